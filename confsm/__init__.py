@@ -1,0 +1,1 @@
+"""The learner: networks, confidence, exploration, epochs, store, metrics, reports, CLI."""

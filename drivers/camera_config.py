@@ -1,0 +1,31 @@
+"""Config of one camera stream."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+
+@dataclass
+class CameraConfig:
+    """A camera as its driver publishes it: size, pinhole intrinsics, rate and encoding."""
+
+    width: int = 320
+    height: int = 240
+    fx: float = 220.0
+    fy: float = 220.0
+    cx: float | None = None  # None: image centre
+    cy: float | None = None
+    rate_hz: float = 30.0  # in the robot's clock
+    encoding: Literal["rgb8", "jpeg"] = "rgb8"
+    jpeg_quality: int = 90
+
+    def validate(self) -> None:
+        if self.width <= 0 or self.height <= 0 or self.rate_hz <= 0:
+            raise ValueError("positive width, height and rate_hz")
+
+    @property
+    def principal_point(self) -> tuple[float, float]:
+        cx = (self.width - 1) / 2 if self.cx is None else self.cx
+        cy = (self.height - 1) / 2 if self.cy is None else self.cy
+        return cx, cy

@@ -1,0 +1,1 @@
+"""The iCub motor-control CAN layer: protocol, emulated cards, host driver, transports."""

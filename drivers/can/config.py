@@ -1,0 +1,71 @@
+"""Config of a robot's CAN side: the bus and, per part, which board and channel drive each joint."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass
+class JointConfig:
+    """One joint behind a control card. Angles in degrees, speeds in degrees per second."""
+
+    name: str
+    board: int  # CAN address 1..14
+    channel: int  # 0 or 1: two joints per board
+    ticks_per_deg: float = 11.375  # sign included (a reversed encoder is negative)
+    min: float = -180.0
+    max: float = 180.0
+    ref_speed: float = 50.0
+    home: float = 0.0  # where the simulator starts the joint
+
+    def validate(self) -> None:
+        if not 1 <= self.board <= 14:
+            raise ValueError(f"board address 1..14 for joint {self.name}")
+        if self.channel not in (0, 1):
+            raise ValueError(f"channel 0 or 1 for joint {self.name}")
+        if self.ticks_per_deg == 0:
+            raise ValueError(f"non-zero ticks_per_deg for joint {self.name}")
+        if not self.min <= self.home <= self.max:
+            raise ValueError(f"min <= home <= max for joint {self.name}")
+        if self.ref_speed <= 0:
+            raise ValueError(f"positive ref_speed for joint {self.name}")
+
+
+@dataclass
+class PartConfig:
+    """A group of joints addressed together (e.g. `right_arm`, `head`), like a YARP part."""
+
+    joints: list[JointConfig]
+
+    def validate(self) -> None:
+        seen = set()
+        for j in self.joints:
+            if (j.board, j.channel) in seen:
+                raise ValueError(f"one joint per board/channel, {j.name} repeats ({j.board}, {j.channel})")
+            seen.add((j.board, j.channel))
+
+
+@dataclass
+class CanConfig:
+    """`bus` goes to python-can unchanged (`can.Bus(**bus)`), so any interface python-can knows works."""
+
+    bus: dict[str, Any] = field(default_factory=lambda: {"interface": "virtual", "channel": "confsm"})
+    parts: dict[str, PartConfig] = field(default_factory=dict)
+
+    def validate(self) -> None:
+        if "interface" not in self.bus:
+            raise ValueError("bus.interface (virtual, socketcan, udp_multicast, zenoh, ...)")
+        seen: dict[tuple[int, int], str] = {}
+        for part in self.parts.values():
+            for j in part.joints:
+                if (j.board, j.channel) in seen:
+                    raise ValueError(f"{j.name} and {seen[(j.board, j.channel)]} share board/channel")
+                seen[(j.board, j.channel)] = j.name
+
+    def joint(self, name: str) -> JointConfig:
+        for part in self.parts.values():
+            for j in part.joints:
+                if j.name == name:
+                    return j
+        raise KeyError(name)

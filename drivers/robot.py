@@ -1,0 +1,50 @@
+"""The robot config: one YAML per robot, naming its hardware and which drivers serve it."""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from drivers import config
+from drivers.camera_config import CameraConfig
+from drivers.can.config import CanConfig
+from drivers.zenoh_session import ZenohConfig
+
+
+@dataclass
+class RobotConfig:
+    """Everything a learner needs to reach a robot, and what starts the robot side.
+
+    `driver` names the object that brings the robot side up (`module:attr`), loaded by name
+    the way python-can loads an interface: a simulator for `confsm sim`/`confsm run`, or
+    nothing for a real robot whose cards and cameras are already on the network.
+    `sim` is opaque here; the driver validates it.
+    """
+
+    name: str
+    driver: str | None = None
+    can: CanConfig = field(default_factory=CanConfig)
+    cameras: dict[str, CameraConfig] = field(default_factory=dict)
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    sim: dict[str, Any] = field(default_factory=dict)
+
+    def validate(self) -> None:
+        if not self.name or "/" in self.name or "*" in self.name:
+            raise ValueError("a robot name usable as a Zenoh key prefix (no '/' or '*')")
+
+
+def load_robot(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> RobotConfig:
+    return config.load(RobotConfig, path, overrides)
+
+
+def load_object(spec: str) -> Any:
+    """Import `package.module:attr` (or `package.module.attr`)."""
+    module, sep, attr = spec.partition(":")
+    if not sep:
+        module, _, attr = spec.rpartition(".")
+    try:
+        return getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError) as e:
+        raise config.ConfigError("", "driver", "an importable 'module:attr'", spec) from e

@@ -1,0 +1,1 @@
+"""MuJoCo models of James and iCub, built at run time."""
