@@ -1,0 +1,253 @@
+"""Experiment config: the paper's parameters (Table III) as defaults, one task per motor group.
+
+Every value the paper gives is the default here; where the paper is silent the default is
+marked "our choice". Loaded with `drivers.config.load(ExperimentConfig, path, overrides)`,
+so a bad value fails at start naming the file, the field and what was expected.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from drivers import config as _config
+
+
+@dataclass
+class StateConfig:
+    """Where a task's state comes from.
+
+    `marker`: the marker's pixel position (x, y) in each listed camera, concatenated in list
+    order (James: one eye, 2-D; iCub fixation: left and right, 4-D). `marker_params` is handed
+    to the marker detector unchanged (the HAL environment validates it).
+    `joints`: encoder angles (degrees) of `joints` of `part` (iCub reaching: eye angles).
+    """
+
+    kind: Literal["marker", "joints"] = "marker"
+    cameras: list[str] = field(default_factory=list)
+    marker_params: dict[str, Any] = field(default_factory=dict)
+    part: str | None = None
+    joints: list[str] = field(default_factory=list)
+
+    @property
+    def dim(self) -> int:
+        return 2 * len(self.cameras) if self.kind == "marker" else len(self.joints)
+
+    def validate(self) -> None:
+        if self.kind == "marker" and not self.cameras:
+            raise ValueError("state.cameras: at least one camera for a marker state")
+        if self.kind == "joints" and (not self.part or not self.joints):
+            raise ValueError("state.part and state.joints for a joint-angle state")
+
+
+@dataclass
+class NetworkConfig:
+    """The three-layer MLP of eq. 13-14, trained by plain gradient descent."""
+
+    hidden: int = 100  # nh (Table III)
+    eta: float = 0.05  # learning rate (Table III)
+    tau: float = 1.0  # f(v) = tanh(v / tau) (eq. 14, Table III)
+    init_range: float = 1.0  # Dw = [-1, 1] (Table III)
+    # Our choice: the paper does not say how samples are presented. Minibatches drawn uniformly
+    # from all samples so far; the gradient is the batch mean, so eta keeps its per-sample meaning.
+    batch_size: int = 16
+    # Our choice: ds is normalised by ds_fraction * (state_high - state_low). One step moves the
+    # state by a small part of its range, so scaling by the whole span would leave Psi's ds
+    # input near zero and make plain gradient descent at eta = 0.05 crawl.
+    ds_fraction: float = 0.125
+
+    def validate(self) -> None:
+        if self.hidden < 1 or self.batch_size < 1:
+            raise ValueError("hidden >= 1 and batch_size >= 1")
+        if self.eta <= 0 or self.tau <= 0 or self.init_range <= 0 or self.ds_fraction <= 0:
+            raise ValueError("positive eta, tau, init_range and ds_fraction")
+
+
+@dataclass
+class MotorConfig:
+    """U-space: u* uniform in Du = [low, high]^Nm, times gain G, in degrees of displacement."""
+
+    low: float = -0.5  # Du (Table III)
+    high: float = 0.5
+    gain: float = 10.0  # G (Table III)
+
+    def validate(self) -> None:
+        if not self.low < self.high or self.gain <= 0:
+            raise ValueError("low < high and a positive gain")
+
+
+@dataclass
+class ConfidenceConfig:
+    """Eq. 11-12. Both a map over `grid` and a global value are kept; `kind` says which one
+    gives the probability of an S-space step (the map is always kept for the figures and the
+    neighbour goal generators)."""
+
+    kind: Literal["map", "global"] = "map"
+    grid: list[int] = field(default_factory=lambda: [8, 8])  # James: 8x8 cells (section III-B)
+    # Our choice (sigma is not given): control error e_u in degrees of the motor command,
+    # about a tenth of the command range G * (high - low) = 10 deg.
+    sigma_u: float = 1.0
+    # Our choice: prediction error in state units (pixels for a marker state).
+    sigma_s: float = 3.0
+    alpha: float = 0.1  # confidence gain (Table III)
+
+    def validate(self) -> None:
+        if not self.grid or any(g < 1 for g in self.grid):
+            raise ValueError("grid: one positive cell count per state dimension")
+        if self.sigma_u <= 0 or self.sigma_s <= 0:
+            raise ValueError("positive sigma_u and sigma_s")
+        if not 0.0 <= self.alpha <= 1.0:
+            raise ValueError("alpha in [0, 1]")
+
+
+Goal = Literal["most_confident_neighbour", "least_confident_neighbour", "fixed", "uniform"]
+
+
+@dataclass
+class ExplorationConfig:
+    """How commands are chosen.
+
+    `active`: S-space with probability C (eq. 7 and section II-C), else U-space; `passive`: U-space only.
+    `goal`: the S-space desired state. `most_confident_neighbour` is the paper's literal James rule
+    and the reference; `least_confident_neighbour` is what its next sentence describes; `fixed`
+    (`goal_state`, iCub fixation) and `uniform` (random over the state range, iCub reaching).
+    The three fixes measured on the prototype (SPEC.md) are off by default:
+    `score_only_u_space` updates confidence only on U-space steps, `skip_clipped` leaves it alone
+    on steps clipped at a joint limit, `give_up_after_clipped` N > 0 stops choosing a goal cell
+    after N clipped S-space steps toward it (0 = never).
+    """
+
+    mode: Literal["active", "passive"] = "active"
+    goal: Goal = "most_confident_neighbour"
+    goal_state: list[float] | None = None
+    score_only_u_space: bool = False
+    skip_clipped: bool = False
+    give_up_after_clipped: int = 0
+
+    def validate(self) -> None:
+        if self.goal == "fixed" and self.goal_state is None:
+            raise ValueError("goal_state for goal: fixed")
+        if self.give_up_after_clipped < 0:
+            raise ValueError("give_up_after_clipped >= 0 (0 = never)")
+
+
+@dataclass
+class TaskConfig:
+    """One learning process: a motor group (`joints` of `part`, in motor order) and a state."""
+
+    part: str
+    joints: list[str]
+    state: StateConfig
+    state_low: list[float]  # normalisation and confidence-grid range, one value per state dimension
+    state_high: list[float]
+    interval: float | None = None  # robot seconds between commands; None = the experiment's dt
+    steps_per_epoch: int | None = None  # None = the experiment's K
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    motor: MotorConfig = field(default_factory=MotorConfig)
+    confidence: ConfidenceConfig = field(default_factory=ConfidenceConfig)
+    exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
+
+    @property
+    def state_dim(self) -> int:
+        return self.state.dim
+
+    @property
+    def motor_dim(self) -> int:
+        return len(self.joints)
+
+    def validate(self) -> None:
+        n = self.state_dim
+        if not self.joints:
+            raise ValueError("joints: at least one joint")
+        if len(self.state_low) != n or len(self.state_high) != n:
+            raise ValueError(f"state_low and state_high with {n} values (the state dimension)")
+        if any(lo >= hi for lo, hi in zip(self.state_low, self.state_high, strict=True)):
+            raise ValueError("state_low < state_high in every dimension")
+        if len(self.confidence.grid) != n:
+            raise ValueError(f"confidence.grid with {n} cell counts (the state dimension)")
+        g = self.exploration.goal_state
+        if g is not None and len(g) != n:
+            raise ValueError(f"exploration.goal_state with {n} values (the state dimension)")
+        if self.interval is not None and self.interval <= 0:
+            raise ValueError("a positive interval")
+        if self.steps_per_epoch is not None and self.steps_per_epoch < 1:
+            raise ValueError("steps_per_epoch >= 1")
+
+
+@dataclass
+class PlanarConfig:
+    """The pure-numpy planar arm (`confsm/planar.py`), James-like by default.
+
+    Links rotate in a vertical plane seen face-on by a pinhole camera at `distance`; joint 0 at
+    `base` (metres in the plane, y up). Joint angles in degrees, relative to the previous link;
+    0 points straight up. The defaults are our choice: the marker can reach 50 of the 64 cells of an
+    8x8 grid over a 320x240 image and leaves the image in about a quarter of the joint range.
+    """
+
+    links: list[float] = field(default_factory=lambda: [0.4, 0.3])
+    joint_min: list[float] = field(default_factory=lambda: [-90.0, 0.0])
+    joint_max: list[float] = field(default_factory=lambda: [90.0, 150.0])
+    home: list[float] = field(default_factory=lambda: [0.0, 90.0])
+    base: list[float] = field(default_factory=lambda: [0.0, -0.3])
+    distance: float = 1.0  # camera to plane, metres
+    focal: float = 300.0  # pixels
+    width: int = 320
+    height: int = 240
+    noise_px: float = 0.0  # Gaussian pixel noise on the observed marker, standard deviation
+
+    def validate(self) -> None:
+        n = len(self.links)
+        if n < 1 or any(v <= 0 for v in self.links):
+            raise ValueError("links: at least one positive length")
+        if not (len(self.joint_min) == len(self.joint_max) == len(self.home) == n):
+            raise ValueError(f"joint_min, joint_max and home with {n} values (one per link)")
+        if any(not lo <= h <= hi for lo, h, hi in zip(self.joint_min, self.home, self.joint_max, strict=True)):
+            raise ValueError("joint_min <= home <= joint_max")
+        if len(self.base) != 2 or self.distance <= 0 or self.focal <= 0 or self.width < 1 or self.height < 1:
+            raise ValueError("base (x, y), positive distance, focal, width and height")
+        if self.noise_px < 0:
+            raise ValueError("noise_px >= 0")
+
+
+@dataclass
+class ExperimentConfig:
+    """E epochs of (K exploration steps on line per task, then L learning iterations off line)."""
+
+    name: str
+    tasks: dict[str, TaskConfig]
+    # `robot`: path to a robot YAML, relative to this file (the CLI resolves it); `planar`: the numpy arm.
+    environment: Literal["robot", "planar"] = "robot"
+    robot: str | None = None
+    planar: PlanarConfig = field(default_factory=PlanarConfig)
+    seed: int = 0
+    epochs: int = 20  # E (Table III)
+    steps_per_epoch: int = 30  # K (Table III)
+    iterations: int = 10000  # L (Table III)
+    dt: float = 1.0  # seconds between commands (Table III)
+
+    def validate(self) -> None:
+        if not self.tasks:
+            raise ValueError("tasks: at least one task")
+        if self.environment == "robot" and not self.robot:
+            raise ValueError("robot: a robot YAML path for environment: robot")
+        if self.epochs < 0 or self.steps_per_epoch < 1 or self.iterations < 0 or self.dt <= 0:
+            raise ValueError("epochs >= 0, steps_per_epoch >= 1, iterations >= 0, dt > 0")
+        if self.environment == "planar":
+            for name, t in self.tasks.items():
+                if t.state_dim != 2 or t.motor_dim != len(self.planar.links):
+                    raise ValueError(
+                        f"task {name}: a planar arm has a 2-D marker state and {len(self.planar.links)} joints"
+                    )
+
+    def interval(self, task: str) -> float:
+        t = self.tasks[task].interval
+        return self.dt if t is None else t
+
+    def steps(self, task: str) -> int:
+        k = self.tasks[task].steps_per_epoch
+        return self.steps_per_epoch if k is None else k
+
+
+def load_experiment(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> ExperimentConfig:
+    return _config.load(ExperimentConfig, path, overrides)
