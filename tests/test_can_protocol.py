@@ -1,0 +1,168 @@
+"""IDs, codes and packing of the iCub motor-control CAN protocol (drivers/can/protocol.py)."""
+
+import contextlib
+
+import can
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from drivers.can import protocol as p
+
+INT_RANGES = {"b": (-128, 127), "B": (0, 255), "h": (-(2**15), 2**15 - 1), "H": (0, 2**16 - 1)}
+INT_RANGES |= {"i": (-(2**31), 2**31 - 1), "I": (0, 2**32 - 1)}
+
+
+def layout_values(layout: p.Layout) -> st.SearchStrategy[dict[str, int]]:
+    return st.fixed_dictionaries({n: st.integers(*INT_RANGES[c]) for n, c in layout.fields})
+
+
+def test_id_layout_matches_the_notes():
+    # class 0, host -> board 5: low nibble is the destination
+    assert p.make_id(p.MsgClass.POLLING_MC, p.HOST, 5) == 0x005
+    # board 5 POSITION broadcast: class 1, source 5, type 1
+    assert p.make_id(p.MsgClass.PERIODIC_MC, 5, p.Periodic.POSITION) == 0x151
+    assert p.make_id(p.MsgClass.BOOTLOADER, p.HOST, p.BROADCAST) == 0x70F
+    assert p.parse_id(0x7A3) == (7, 0xA, 3)
+
+
+@given(st.integers(0, 7), st.integers(0, 15), st.integers(0, 15))
+def test_id_round_trip(cls, src, dst):
+    ident = p.make_id(cls, src, dst)
+    assert 0 <= ident <= 0x7FF
+    assert p.parse_id(ident) == (cls, src, dst)
+
+
+@pytest.mark.parametrize("args", [(8, 0, 0), (0, 16, 0), (0, 0, -1)])
+def test_make_id_rejects_out_of_range(args):
+    with pytest.raises(p.ProtocolError):
+        p.make_id(*args)
+
+
+def test_parse_id_rejects_extended():
+    with pytest.raises(p.ProtocolError):
+        p.parse_id(0x800)
+
+
+def test_data0_carries_joint_bit_and_command():
+    msg = p.encode_request(3, p.Cmd.POSITION_MOVE, joint=1, target=-1000, speed=50)
+    assert msg.arbitration_id == 0x003 and not msg.is_extended_id
+    assert msg.data[0] == 0x80 | 27
+    assert bytes(msg.data[1:]) == (-1000).to_bytes(4, "little", signed=True) + (50).to_bytes(2, "little")
+    assert len(msg.data) == 7
+
+
+def test_reply_swaps_source_and_destination_and_echoes_data0():
+    req = p.encode_request(9, p.Cmd.GET_ENCODER_POSITION, joint=1)
+    rep = p.encode_reply(9, p.Cmd.GET_ENCODER_POSITION, joint=1, ticks=12345, speed=-3)
+    assert p.parse_id(rep.arbitration_id) == (0, 9, 0)
+    assert p.parse_id(req.arbitration_id) == (0, 0, 9)
+    assert rep.data[0] == req.data[0]
+
+
+@given(st.data())
+def test_every_command_request_and_reply_round_trip(data):
+    cmd = data.draw(st.sampled_from(list(p.COMMANDS)))
+    board = data.draw(st.sampled_from(list(p.BOARD_ADDRESSES)))
+    joint = data.draw(st.integers(0, 1))
+    spec = p.COMMANDS[cmd]
+    values = data.draw(layout_values(spec.request))
+    got = p.decode_request(p.encode_request(board, cmd, joint, **values))
+    assert got == p.Polling(p.HOST, board, joint, cmd, values)
+    if spec.reply is not None:
+        values = data.draw(layout_values(spec.reply))
+        got = p.decode_reply(p.encode_reply(board, cmd, joint, **values))
+        assert got == p.Polling(board, p.HOST, joint, cmd, values)
+
+
+@given(st.sampled_from(list(p.BOARD_ADDRESSES)), st.integers(-(2**31), 2**31 - 1), st.integers(-(2**31), 2**31 - 1))
+def test_position_round_trip(board, t0, t1):
+    msg = p.encode_position(board, t0, t1)
+    assert len(msg.data) == 8
+    assert p.decode_position(msg) == (board, t0, t1)
+
+
+@given(st.sampled_from(list(p.BOARD_ADDRESSES)), layout_values(p.PERIODIC[p.Periodic.STATUS]))
+def test_status_round_trip(board, values):
+    status = p.Status(**values)
+    msg = p.encode_status(board, status)
+    assert p.parse_id(msg.arbitration_id) == (1, board, p.Periodic.STATUS)
+    assert p.decode_status(msg) == (board, status)
+
+
+def test_status_accessors():
+    st_ = p.Status(faults0=0, faults1=int(p.Fault.OVERCURRENT | p.Fault.HALL), mode0=1, mode1=0xA0)
+    assert st_.faults(1) == p.Fault.OVERCURRENT | p.Fault.HALL
+    assert st_.faults(0) == p.Fault(0)
+    assert st_.mode(1) == p.ControlMode.HW_FAULT
+
+
+def test_discovery_round_trip():
+    req = p.encode_discovery()
+    assert req.arbitration_id == 0x70F and bytes(req.data) == b"\xff"
+    assert p.decode_discovery(req) == p.HOST
+    info = p.BoardInfo(address=4, board_type=p.BoardType.MC4, fw_major=1, fw_minor=2, build=3)
+    rep = p.encode_discovery_reply(info)
+    assert rep.arbitration_id == 0x740
+    assert bytes(rep.data) == bytes([0xFF, 3, 1, 2, 3])
+    assert p.decode_discovery_reply(rep) == info
+
+
+def test_policy_bits():
+    assert p.policy_bit(p.Periodic.POSITION) == 1
+    assert p.policy_bit(p.Periodic.STATUS) == 4
+    assert p.DEFAULT_BCAST_POLICY == 5
+
+
+def frame(ident: int, data: bytes, **kw) -> can.Message:
+    return can.Message(arbitration_id=ident, data=data, is_extended_id=kw.pop("ext", False), **kw)
+
+
+@pytest.mark.parametrize(
+    "msg, kind",
+    [
+        (frame(0x001, b""), "bad_length"),
+        (frame(0x001, bytes([99])), "unknown_command"),
+        (frame(0x001, bytes([0x80 | 2])), "deprecated_command"),
+        (frame(0x001, bytes([27, 1, 2])), "bad_length"),  # POSITION_MOVE wants 7 bytes
+        (frame(0x001, bytes([46, 0])), "bad_length"),  # STOP_TRAJECTORY wants 1
+        (frame(0x201, bytes([7])), "bad_class"),
+        (frame(0x001, bytes([7]), ext=True), "extended_id"),
+        (frame(0x001, b"", is_remote_frame=True, dlc=1), "remote_frame"),
+    ],
+)
+def test_malformed_requests_raise_protocol_error_with_kind(msg, kind):
+    with pytest.raises(p.ProtocolError) as e:
+        p.decode_request(msg)
+    assert e.value.kind == kind
+
+
+def test_reply_of_a_command_without_reply_is_malformed():
+    with pytest.raises(p.ProtocolError):
+        p.decode_reply(frame(0x010, bytes([46])))
+    with pytest.raises(p.ProtocolError):
+        p.encode_reply(1, p.Cmd.STOP_TRAJECTORY)
+
+
+def test_encoding_checks_fields_and_ranges():
+    with pytest.raises(p.ProtocolError):
+        p.encode_request(1, p.Cmd.POSITION_MOVE, target=1)  # speed missing
+    with pytest.raises(p.ProtocolError):
+        p.encode_request(1, p.Cmd.SET_CONTROL_MODE, mode=256)
+    with pytest.raises(p.ProtocolError):
+        p.encode_request(1, p.Cmd.STOP_TRAJECTORY, joint=2)
+
+
+@given(st.integers(0, 0x7FF), st.binary(max_size=8), st.booleans())
+def test_decoders_raise_only_protocol_error(ident, data, ext):
+    msg = frame(ident, data, ext=ext)
+    for decode in (p.decode_request, p.decode_reply, p.decode_position, p.decode_status, p.decode_discovery):
+        with contextlib.suppress(p.ProtocolError):
+            decode(msg)
+
+
+def test_destination_routes_polling_classes_only():
+    assert p.destination(p.encode_request(5, p.Cmd.STOP_TRAJECTORY)) == 5
+    assert p.destination(p.encode_discovery()) == p.BROADCAST
+    assert p.destination(p.encode_position(5, 0, 0)) is None
+    assert p.destination(frame(0x005, b"", ext=True)) is None
