@@ -1,0 +1,526 @@
+"""Emulated MC4-class motor-control card firmware, and a rack that puts many cards on one bus.
+
+`MotorCard` is pure logic: no threads, no bus, no clock of its own. `handle(msg, now)`
+answers one received frame, `tick(now)` runs one 1 ms control step at robot time `now`
+(seconds); both return the frames the board sends. The card works in encoder ticks, as
+the firmware does, and drives a `JointBackend` in degrees.
+
+Behaviour (the parts of real firmware this project needs):
+- boots idle; SET_CONTROL_MODE selects idle / position / velocity / force-idle (force-idle
+  also clears a hardware fault);
+- POSITION_MOVE (position mode only; ignored otherwise) plans a minimum-jerk trajectory
+  from the current reference state (position, velocity, acceleration stay continuous when a
+  move interrupts another) to the target clamped to the limits, lasting distance / speed:
+  the commanded speed is the move's average speed (speed 0 = the joint's `ref_speed`);
+- VELOCITY_MOVE in velocity mode, ramped at `acc` and stopped at the limits;
+- SET_MIN/MAX_POSITION narrow the limits, never beyond the configured ones; the reference is
+  clamped to the configured limits on every tick, so no frame can drive a joint past them;
+- POSITION broadcast every 5 ms, STATUS on change (at most once per tick) and every 5 s,
+  both as SET_BCAST_POLICY enables (default both);
+- a malformed frame addressed to the board is counted (STATUS d7, saturating at 255, plus
+  `errors` by kind) and otherwise ignored; well-formed commands the current mode does not
+  accept are counted in `ignored`.
+The backend's set point is written on every tick while an axis is driven (position or
+velocity mode) and never while it is idle or faulted.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable, Iterable
+
+import can
+
+from drivers.can import protocol as p
+from drivers.can.backend import IdealJoint, JointBackend
+from drivers.can.config import JointConfig
+
+log = logging.getLogger(__name__)
+
+CONTROL_PERIOD = 0.001
+POSITION_PERIOD = 0.005
+STATUS_PERIOD = 5.0
+FIRMWARE = (1, 0, 0)  # major, minor, build reported by this emulation
+_EPS = 1e-9
+_INT32 = (-(2**31), 2**31 - 1)
+_INT16 = (-(2**15), 2**15 - 1)
+_SETTABLE_MODES = frozenset({p.ControlMode.IDLE, p.ControlMode.POSITION, p.ControlMode.VELOCITY})
+
+
+def _clamp(x: float, lo: float, hi: float) -> float:
+    return lo if x < lo else hi if x > hi else x
+
+
+def _sat(x: float, bounds: tuple[int, int]) -> int:
+    return int(_clamp(round(x), *bounds))
+
+
+class _Axis:
+    """One channel's firmware state, in encoder ticks."""
+
+    def __init__(self, cfg: JointConfig, backend: JointBackend):
+        self.cfg, self.backend, self.tpd = cfg, backend, cfg.ticks_per_deg
+        a, b = cfg.min * self.tpd, cfg.max * self.tpd
+        self.cfg_lo, self.cfg_hi = min(a, b), max(a, b)  # hard limits, never exceeded
+        self.lo, self.hi = self.cfg_lo, self.cfg_hi  # soft limits, narrowed by the host
+        self.ref_speed = abs(cfg.ref_speed * self.tpd)  # ticks/s
+        self.mode = p.ControlMode.IDLE
+        self.faults = 0
+        self.ref = 0.0  # reference position, ticks
+        self.target = 0.0
+        self.speed = self.ref_speed  # of the current move
+        self.moving = False
+        self.t0 = 0.0
+        self.duration = 0.0
+        self.coef = (0.0,) * 6
+        self.vel = 0.0  # velocity mode: reference velocity and its target, ticks/s
+        self.vel_target = 0.0
+        self.acc = 0.0  # ticks/s^2, 0 = step
+        self.last_now: float | None = None
+        self.meas_speed = 0.0  # ticks/s, from the 5 ms encoder samples
+        self.sample: tuple[float, float] | None = None  # (time, ticks) of the last 5 ms sample
+
+    def encoder(self) -> int:
+        return _sat(self.backend.read_position() * self.tpd, _INT32)
+
+    def drive(self) -> None:
+        self.backend.set_desired_position(_clamp(self.ref / self.tpd, self.cfg.min, self.cfg.max))
+
+    def state(self, now: float) -> tuple[float, float, float]:
+        """Reference position, velocity, acceleration at `now`."""
+        if self.mode == p.ControlMode.VELOCITY:
+            return self.ref, self.vel, 0.0
+        if not self.moving:
+            return self.ref, 0.0, 0.0
+        s = _clamp(now - self.t0, 0.0, self.duration)
+        c0, c1, c2, c3, c4, c5 = self.coef
+        x = c0 + s * (c1 + s * (c2 + s * (c3 + s * (c4 + s * c5))))
+        v = c1 + s * (2 * c2 + s * (3 * c3 + s * (4 * c4 + s * 5 * c5)))
+        a = 2 * c2 + s * (6 * c3 + s * (12 * c4 + s * 20 * c5))
+        return x, v, a
+
+    def plan(self, now: float, target: float, speed: float) -> None:
+        """Minimum-jerk move from the reference state at `now` to rest at `target`."""
+        x0, v0, a0 = self.state(now)
+        d = target - x0
+        T = max(abs(d) / speed, CONTROL_PERIOD)
+        self.coef = (
+            x0,
+            v0,
+            a0 / 2,
+            (20 * d - 12 * v0 * T - 3 * a0 * T * T) / (2 * T**3),
+            (-30 * d + 16 * v0 * T + 3 * a0 * T * T) / (2 * T**4),
+            (12 * d - 6 * v0 * T - a0 * T * T) / (2 * T**5),
+        )
+        self.ref, self.target, self.speed = x0, target, speed
+        self.t0, self.duration, self.moving = now, T, True
+
+    def hold(self, now: float) -> None:
+        """Stop where the reference is now (STOP_TRAJECTORY)."""
+        self.ref = self.state(now)[0]
+        self.moving = False
+        self.vel = self.vel_target = 0.0
+
+    def enter(self, mode: p.ControlMode, now: float) -> None:
+        if mode in (p.ControlMode.POSITION, p.ControlMode.VELOCITY):
+            if self.mode == p.ControlMode.IDLE:
+                # Take over from wherever the joint is: no jump of the set point.
+                self.ref = _clamp(self.encoder(), self.cfg_lo, self.cfg_hi)
+            else:
+                self.ref = self.state(now)[0]
+        self.moving = False
+        self.vel = self.vel_target = 0.0
+        self.mode = mode
+        self.last_now = now
+
+    def step(self, now: float) -> None:
+        if self.mode == p.ControlMode.POSITION:
+            if self.moving:
+                if now - self.t0 >= self.duration - _EPS:
+                    self.ref, self.moving = self.target, False
+                else:
+                    self.ref = _clamp(self.state(now)[0], self.cfg_lo, self.cfg_hi)
+            self.drive()
+        elif self.mode == p.ControlMode.VELOCITY:
+            dt = _clamp(now - (self.last_now if self.last_now is not None else now), 0.0, 10 * CONTROL_PERIOD)
+            if self.acc > 0:
+                dv = _clamp(self.vel_target - self.vel, -self.acc * dt, self.acc * dt)
+                self.vel += dv
+            else:
+                self.vel = self.vel_target
+            ref = self.ref + self.vel * dt
+            if ref < self.lo or ref > self.hi:
+                ref = _clamp(ref, self.lo, self.hi)
+                self.vel = 0.0
+            self.ref = _clamp(ref, self.cfg_lo, self.cfg_hi)
+            self.drive()
+        self.last_now = now
+
+    def done(self) -> bool:
+        if self.mode == p.ControlMode.VELOCITY:
+            return self.vel == 0.0 and self.vel_target == 0.0
+        return not self.moving
+
+    def set_limit(self, which: p.Cmd, ticks: int, now: float) -> bool:
+        """Narrow (or restore within the configured range) one limit; False if it would cross the other."""
+        t = _clamp(float(ticks), self.cfg_lo, self.cfg_hi)
+        lo, hi = (t, self.hi) if which == p.Cmd.SET_MIN_POSITION else (self.lo, t)
+        if lo > hi:
+            return False
+        self.lo, self.hi = lo, hi
+        if self.mode == p.ControlMode.POSITION:
+            goal = self.target if self.moving else self.ref
+            if not lo <= goal <= hi:
+                self.plan(now, _clamp(goal, lo, hi), self.speed)
+        return True
+
+
+class MotorCard:
+    """One emulated board (address 1..14) with its joints (one or two channels)."""
+
+    def __init__(
+        self,
+        address: int,
+        joints: list[JointConfig],
+        backends: dict[int, JointBackend],
+        board_type: int = p.BoardType.MC4,
+        firmware: tuple[int, int, int] = FIRMWARE,
+    ):
+        if address not in p.BOARD_ADDRESSES:
+            raise ValueError(f"board address {address} not in 1..14")
+        self.address = address
+        self.axes: dict[int, _Axis] = {}
+        for j in joints:
+            if j.board != address:
+                raise ValueError(f"joint {j.name} is on board {j.board}, not {address}")
+            if j.channel in self.axes:
+                raise ValueError(f"board {address} channel {j.channel} given twice")
+            if j.channel not in backends:
+                raise ValueError(f"no backend for joint {j.name} (board {address} channel {j.channel})")
+            self.axes[j.channel] = _Axis(j, backends[j.channel])
+        if not self.axes:
+            raise ValueError(f"board {address} has no joints")
+        self.info = p.BoardInfo(address, int(board_type), *firmware)
+        self.policy = p.DEFAULT_BCAST_POLICY
+        self.can_status = 0
+        self.tx_errors = 0
+        self.rx_errors = 0
+        self.errors: collections.Counter[str] = collections.Counter()  # malformed frames by kind
+        self.ignored: collections.Counter[str] = collections.Counter()  # valid commands not accepted now
+        self._status_dirty = True  # the first tick announces the boot state
+        self._next_position: float | None = None
+        self._next_status = 0.0
+        self._handlers: dict[p.Cmd, Callable[[_Axis, p.Polling, float], dict[str, int] | None]] = {
+            p.Cmd.GET_CONTROL_MODE: lambda ax, r, now: {"mode": ax.mode},
+            p.Cmd.MOTION_DONE: lambda ax, r, now: {"done": int(ax.done())},
+            p.Cmd.SET_CONTROL_MODE: self._set_mode,
+            p.Cmd.GET_ENCODER_POSITION: lambda ax, r, now: {
+                "ticks": ax.encoder(),
+                "speed": _sat(ax.meas_speed / 10, _INT16),
+            },
+            p.Cmd.POSITION_MOVE: self._position_move,
+            p.Cmd.VELOCITY_MOVE: self._velocity_move,
+            p.Cmd.STOP_TRAJECTORY: self._stop,
+            p.Cmd.GET_ERROR_STATUS: lambda ax, r, now: {
+                "faults": ax.faults,
+                "mode": ax.mode,
+                "can_status": self.can_status,
+                "board_status": 0,
+                "tx_errors": self.tx_errors,
+                "rx_errors": self.rx_errors,
+            },
+            p.Cmd.SET_MIN_POSITION: self._set_limit,
+            p.Cmd.SET_MAX_POSITION: self._set_limit,
+            p.Cmd.SET_BCAST_POLICY: self._set_policy,
+            p.Cmd.GET_FIRMWARE_VERSION: lambda ax, r, now: {
+                "board_type": self.info.board_type,
+                "fw_major": self.info.fw_major,
+                "fw_minor": self.info.fw_minor,
+                "build": self.info.build,
+                "proto_major": p.PROTOCOL_VERSION[0],
+                "proto_minor": p.PROTOCOL_VERSION[1],
+            },
+        }
+
+    # ------------------------------------------------------------ frames in
+
+    def handle(self, msg: can.Message, now: float) -> list[can.Message]:
+        """Process one received frame; returns the replies (frames for other boards are ignored)."""
+        dst = p.destination(msg)
+        if dst is None or (dst != self.address and dst != p.BROADCAST):
+            return []
+        try:
+            cls = msg.arbitration_id >> 8
+            if cls == p.MsgClass.BOOTLOADER:
+                return [p.encode_discovery_reply(self.info, dst=p.decode_discovery(msg))]
+            if cls != p.MsgClass.POLLING_MC:
+                raise p.ProtocolError("bad_class", f"class {cls} is not for a motor-control board")
+            req = p.decode_request(msg)
+            ax = self.axes.get(req.joint)
+            if ax is None:
+                raise p.ProtocolError("bad_joint", f"board {self.address} has no channel {req.joint}")
+            values = self._handlers[req.cmd](ax, req, now)
+        except p.ProtocolError as e:
+            self._malformed(e.kind)
+            return []
+        if values is None:
+            return []
+        return [p.encode_reply(self.address, req.cmd, req.joint, dst=req.src, **values)]
+
+    def _malformed(self, kind: str) -> None:
+        self.errors[kind] += 1
+        if self.rx_errors < 255:
+            self.rx_errors += 1
+            self._status_dirty = True
+
+    def _set_mode(self, ax: _Axis, req: p.Polling, now: float) -> None:
+        raw = req.values["mode"]
+        try:
+            mode = p.ControlMode(raw)
+        except ValueError:
+            raise p.ProtocolError("bad_value", f"control mode {raw:#x}") from None
+        if mode == p.ControlMode.FORCE_IDLE:
+            ax.faults = 0
+            mode = p.ControlMode.IDLE
+        elif mode not in _SETTABLE_MODES:
+            raise p.ProtocolError("unsupported_mode", f"control mode {mode.name} is not emulated")
+        elif ax.mode == p.ControlMode.HW_FAULT:
+            self.ignored["mode_while_faulted"] += 1
+            return None
+        if mode != ax.mode:  # re-selecting the current mode changes nothing (a move goes on)
+            self._status_dirty = True
+            ax.enter(mode, now)
+        return None
+
+    def _position_move(self, ax: _Axis, req: p.Polling, now: float) -> None:
+        speed = req.values["speed"]
+        if speed < 0:
+            raise p.ProtocolError("bad_value", f"negative speed {speed}")
+        if ax.mode != p.ControlMode.POSITION:
+            self.ignored["position_move_not_in_position_mode"] += 1
+            return None
+        ax.plan(now, _clamp(float(req.values["target"]), ax.lo, ax.hi), speed * 10.0 if speed else ax.ref_speed)
+        return None
+
+    def _velocity_move(self, ax: _Axis, req: p.Polling, now: float) -> None:
+        if req.values["acc"] < 0:
+            raise p.ProtocolError("bad_value", f"negative acceleration {req.values['acc']}")
+        if ax.mode != p.ControlMode.VELOCITY:
+            self.ignored["velocity_move_not_in_velocity_mode"] += 1
+            return None
+        ax.vel_target = req.values["vel"] * 10.0
+        ax.acc = req.values["acc"] * 10.0
+        return None
+
+    def _stop(self, ax: _Axis, req: p.Polling, now: float) -> None:
+        if ax.mode in (p.ControlMode.POSITION, p.ControlMode.VELOCITY):
+            ax.hold(now)
+        return None
+
+    def _set_limit(self, ax: _Axis, req: p.Polling, now: float) -> None:
+        if not ax.set_limit(req.cmd, req.values["ticks"], now):
+            raise p.ProtocolError("bad_value", f"{req.cmd.name} {req.values['ticks']} crosses the other limit")
+        return None
+
+    def _set_policy(self, ax: _Axis, req: p.Polling, now: float) -> None:
+        self.policy = req.values["mask"]
+        self._status_dirty = True  # announce the state at once if STATUS was just enabled
+        return None
+
+    # ------------------------------------------------------------ control loop
+
+    def tick(self, now: float) -> list[can.Message]:
+        """One 1 ms control step at robot time `now`; returns the broadcasts due."""
+        for ax in self.axes.values():
+            ax.step(now)
+        out = []
+        if self._next_position is None:
+            self._next_position = now
+        if now >= self._next_position - _EPS:
+            ticks = [0, 0]
+            for ch, ax in self.axes.items():
+                exact = ax.backend.read_position() * ax.tpd  # unrounded: a speed from whole ticks is too coarse
+                ticks[ch] = _sat(exact, _INT32)
+                if ax.sample is not None and now > ax.sample[0]:
+                    ax.meas_speed = (exact - ax.sample[1]) / (now - ax.sample[0])
+                ax.sample = (now, exact)
+            if self.policy & p.policy_bit(p.Periodic.POSITION):
+                out.append(p.encode_position(self.address, ticks[0], ticks[1]))
+            self._next_position += POSITION_PERIOD
+            if self._next_position <= now:  # fell behind (a paused clock): restart the grid
+                self._next_position = now + POSITION_PERIOD
+        if self.policy & p.policy_bit(p.Periodic.STATUS) and (self._status_dirty or now >= self._next_status):
+            out.append(p.encode_status(self.address, self.status()))
+            self._status_dirty = False
+            self._next_status = now + STATUS_PERIOD
+            if self.can_status:
+                self.can_status = 0  # latched bits clear once reported
+                self._status_dirty = True
+        return out
+
+    def status(self) -> p.Status:
+        """What the next STATUS broadcast says."""
+        a0, a1 = self.axes.get(0), self.axes.get(1)
+        missing = p.ControlMode.NOT_CONFIGURED
+        return p.Status(
+            faults0=a0.faults if a0 else 0,
+            mode0=a0.mode if a0 else missing,
+            faults1=a1.faults if a1 else 0,
+            mode1=a1.mode if a1 else missing,
+            can_status=self.can_status,
+            board_status=0,
+            tx_errors=self.tx_errors,
+            rx_errors=self.rx_errors,
+        )
+
+    # ------------------------------------------------------------ hooks for the rack and for tests
+
+    def note_tx_error(self) -> None:
+        """A frame this board emitted could not be sent (the rack calls this)."""
+        self.tx_errors = min(255, self.tx_errors + 1)
+        self.can_status |= p.CanStatus.TX_OVERFLOW
+        self._status_dirty = True
+
+    def inject_fault(self, channel: int, bits: int) -> None:
+        """Raise hardware fault `bits` (protocol.Fault) on one axis: it stops and enters hw-fault mode."""
+        if channel not in self.axes:
+            raise ValueError(f"board {self.address} has no channel {channel}")
+        bits = int(bits)
+        if not 0 < bits <= 0x7F:
+            raise ValueError(f"fault bits {bits:#x} (protocol.Fault)")
+        ax = self.axes[channel]
+        ax.faults |= bits
+        ax.moving = False
+        ax.vel = ax.vel_target = 0.0
+        ax.mode = p.ControlMode.HW_FAULT
+        self._status_dirty = True
+
+    def position(self, channel: int) -> float:
+        """The joint's measured angle, degrees (for tests and tools)."""
+        ax = self.axes[channel]
+        return ax.backend.read_position()
+
+    def limits(self, channel: int) -> tuple[float, float]:
+        """The current (possibly narrowed) limits in ticks."""
+        ax = self.axes[channel]
+        return ax.lo, ax.hi
+
+
+def cards_for(
+    joints: Iterable[JointConfig], backend: Callable[[JointConfig], JointBackend] | None = None
+) -> list[MotorCard]:
+    """One card per board address for `joints`; `backend(joint)` makes each joint's physics
+    (default: an IdealJoint at the joint's home)."""
+    make = backend or (lambda j: IdealJoint(j.home))
+    boards: dict[int, list[JointConfig]] = collections.defaultdict(list)
+    for j in joints:
+        boards[j.board].append(j)
+    return [MotorCard(a, js, {j.channel: make(j) for j in js}) for a, js in sorted(boards.items())]
+
+
+class CardRack:
+    """Many cards behind one python-can bus node, as boards share one CAN segment.
+
+    The rack does not shut the bus down: whoever opened it does.
+    """
+
+    MAX_FRAMES_PER_TICK = 512  # keeps the control loop ticking under a flood (a real bus carries ~9/ms)
+    MAX_CATCH_UP = 50  # ticks replayed after a stall before the schedule skips ahead
+
+    def __init__(self, bus: can.BusABC, cards: Iterable[MotorCard]):
+        self.bus = bus
+        self.cards = list(cards)
+        self._by_address: dict[int, MotorCard] = {}
+        for c in self.cards:
+            if c.address in self._by_address:
+                raise ValueError(f"two cards at address {c.address}")
+            self._by_address[c.address] = c
+        self._calls: collections.deque[Callable[[], None]] = collections.deque()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self.skipped_ticks = 0  # real-time ticks dropped because the loop fell too far behind
+        self.error: BaseException | None = None  # what ended the real-time thread, if anything
+
+    def call_soon(self, fn: Callable[[], None]) -> None:
+        """Run `fn` in the rack's thread at the start of the next tick (thread-safe)."""
+        self._calls.append(fn)
+
+    def tick(self, now: float) -> None:
+        """Route received frames, step every card, send what they emit stamped `now`."""
+        while self._calls:
+            self._calls.popleft()()
+        out: list[tuple[MotorCard, can.Message]] = []
+        recv = self.bus.recv
+        for _ in range(self.MAX_FRAMES_PER_TICK):
+            msg = recv(0)
+            if msg is None:
+                break
+            dst = p.destination(msg)
+            if dst is None:
+                continue
+            targets = self.cards if dst == p.BROADCAST else (self._by_address.get(dst),)
+            for card in targets:
+                if card is not None:
+                    out.extend((card, m) for m in card.handle(msg, now))
+        for card in self.cards:
+            out.extend((card, m) for m in card.tick(now))
+        for card, msg in out:
+            msg.timestamp = now
+            try:
+                self.bus.send(msg)
+            except can.CanError:
+                card.note_tx_error()
+
+    def run_realtime(self, stop_event: threading.Event, period: float = CONTROL_PERIOD) -> None:
+        """Tick every `period` wall seconds (time.monotonic) until `stop_event` is set.
+
+        Ticks follow an absolute schedule, so they do not drift; after a stall the missed ticks
+        are replayed at their scheduled times (up to MAX_CATCH_UP, then the schedule skips ahead).
+        """
+        next_t = time.monotonic()
+        while not stop_event.is_set():
+            now = time.monotonic()
+            if now < next_t:
+                stop_event.wait(next_t - now)
+                continue
+            behind = math.floor((now - next_t) / period)
+            if behind > self.MAX_CATCH_UP:
+                skip = behind - self.MAX_CATCH_UP
+                self.skipped_ticks += skip
+                next_t += skip * period
+            self.tick(next_t)
+            next_t += period
+
+    def start(self) -> CardRack:
+        """Run `run_realtime` on a daemon thread."""
+        if self._thread is not None:
+            raise RuntimeError("rack already started")
+        self._stop.clear()
+
+        def run() -> None:
+            try:
+                self.run_realtime(self._stop)
+            except Exception as e:  # the bus went away or a backend failed: record it, stop ticking
+                self.error = e
+                log.exception("card rack stopped")
+
+        self._thread = threading.Thread(target=run, name="CardRack", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 5.0) -> None:
+        if self._thread is None:
+            return
+        self._stop.set()
+        self._thread.join(timeout)
+        self._thread = None
+
+    def __enter__(self) -> CardRack:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
