@@ -1,0 +1,273 @@
+"""The simulated world: MuJoCo physics in robot time, each configured joint as a card backend, eye cameras.
+
+The world knows nothing of CAN or Zenoh: `sim_bridge.daemon` ticks the cards and publishes
+what `render` returns. Robot time advances only through `step_ms`, 1 ms at a time (the
+cards' control period); physics runs at the model's own dt within that.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import mujoco
+import numpy as np
+
+from drivers.config import ConfigError, from_dict
+from drivers.robot import RobotConfig
+from sim_bridge.models import HIDDEN_FROM_EYES, MARKER
+
+MS = 1e-3
+
+
+@dataclass
+class MarkerSpec:
+    """The visual marker on the hand (a sphere)."""
+
+    radius: float = 0.015  # m
+    rgba: tuple[float, float, float, float] = (0.1, 0.8, 0.1, 1.0)
+
+    def validate(self) -> None:
+        if self.radius <= 0 or not all(0 <= c <= 1 for c in self.rgba):
+            raise ValueError("positive radius and rgba in [0, 1]")
+
+
+@dataclass
+class SimConfig:
+    """The `sim` section of a robot config: what the simulator daemon needs beyond the hardware description."""
+
+    model: Literal["james", "icub"]  # module in sim_bridge.models
+    # Physics step, s. It divides 1 ms (several physics steps per card tick) or is a whole
+    # number of ms (one physics step every few card ticks).
+    timestep: float = 0.001
+    realtime_factor: float | Literal["max"] = 1.0  # robot seconds per wall second; "max": unpaced
+    clock_period_ms: int = 10  # how often the robot clock is published, robot time
+    marker: MarkerSpec = field(default_factory=MarkerSpec)
+    rest: dict[str, float] = field(default_factory=dict)  # deg, model joints that no card drives
+    # Render and publish a camera only while someone subscribes to it (Zenoh matching status).
+    render_on_demand: bool = True
+    icub_model: str = "iCubGazeboV2_5"  # icub-models robot the iCub model is built from
+    cache_dir: str | None = None  # built-model cache; None: ~/.cache/confsm/models
+
+    def validate(self) -> None:
+        if self.timestep <= 0:
+            raise ValueError("positive timestep")
+        if not (_ratio(MS, self.timestep) or _ratio(self.timestep, MS)):
+            raise ValueError("timestep dividing 1 ms (e.g. 0.0005) or a whole number of ms (e.g. 0.002)")
+        if self.realtime_factor != "max" and self.realtime_factor <= 0:
+            raise ValueError("positive realtime_factor or 'max'")
+        if self.clock_period_ms < 1:
+            raise ValueError("clock_period_ms >= 1")
+
+
+def _ratio(a: float, b: float) -> int:
+    """a / b when it is a whole number >= 1, else 0."""
+    n = round(a / b)
+    return n if n >= 1 and abs(n * b - a) < 1e-9 * a else 0
+
+
+def sim_config(robot_cfg: RobotConfig) -> SimConfig:
+    """Validate the robot config's opaque `sim` mapping (errors name `sim.<field>`)."""
+    return from_dict(SimConfig, robot_cfg.sim, source=f"robot {robot_cfg.name}", path="sim")
+
+
+class MujocoJoint:
+    """`JointBackend` on a MuJoCo joint, or on a fixed tendon coupling several (iCub eye version, vergence).
+
+    Degrees in and out; the set point goes to the position actuator of the same name.
+    """
+
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, name: str):
+        self.name = name
+        self._qpos = data.qpos
+        self._ctrl = data.ctrl
+        self._act = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
+        if self._act < 0:
+            raise ValueError(f"model has no actuator {name!r}")
+        jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+        if jid >= 0:
+            self.qpos_adr = np.array([model.jnt_qposadr[jid]])
+            self.coef = np.ones(1)
+        else:
+            tid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_TENDON, name)
+            if tid < 0:
+                raise ValueError(f"model has no joint or tendon {name!r}")
+            wraps = range(model.tendon_adr[tid], model.tendon_adr[tid] + model.tendon_num[tid])
+            if any(model.wrap_type[w] != mujoco.mjtWrap.mjWRAP_JOINT for w in wraps):
+                raise ValueError(f"tendon {name!r} is not a fixed (joint) tendon")
+            self.qpos_adr = np.array([model.jnt_qposadr[model.wrap_objid[w]] for w in wraps])
+            self.coef = np.array([model.wrap_prm[w] for w in wraps])
+        self._single = int(self.qpos_adr[0]) if len(self.qpos_adr) == 1 else None
+
+    def read_position(self) -> float:
+        if self._single is not None:
+            return math.degrees(self._qpos[self._single])
+        return math.degrees(float(self.coef @ self._qpos[self.qpos_adr]))
+
+    def set_desired_position(self, deg: float) -> None:
+        self._ctrl[self._act] = math.radians(deg)
+
+    @property
+    def desired_position(self) -> float:
+        return math.degrees(self._ctrl[self._act])
+
+
+class World:
+    """A robot config's MuJoCo model, stepped 1 ms of robot time at a time.
+
+    Joints start at their configured `home` (others at `sim.rest`, else the model's zero
+    clamped into range), and their actuators hold there until a card moves them.
+    `render` and `close` must be called from one thread (the OpenGL context is bound to it).
+    """
+
+    def __init__(self, robot_cfg: RobotConfig):
+        self.cfg = robot_cfg
+        self.sim = sim_config(robot_cfg)
+        _check_cameras(robot_cfg)
+        self.model = importlib.import_module(f"sim_bridge.models.{self.sim.model}").build(robot_cfg, self.sim)
+        self.model.opt.timestep = self.sim.timestep
+        self.data = mujoco.MjData(self.model)
+        self._substeps = _ratio(MS, self.sim.timestep)  # physics steps per ms, or 0
+        self._every_ms = _ratio(self.sim.timestep, MS)  # ms per physics step when dt >= 1 ms
+        self._ms = 0
+        names = [j.name for part in robot_cfg.can.parts.values() for j in part.joints]
+        try:
+            self.joints = {n: MujocoJoint(self.model, self.data, n) for n in names}
+        except ValueError as e:
+            where = f"robot {robot_cfg.name}"
+            raise ConfigError(where, "can.parts", f"joints of the {self.sim.model} model", str(e)) from None
+        self._initial_pose()
+        self._cam_ids = {name: self._camera_id(name) for name in robot_cfg.cameras}
+        self._scene_option = mujoco.MjvOption()
+        self._scene_option.geomgroup[HIDDEN_FROM_EYES] = 0
+        self._renderers: dict[tuple[int, int], _Renderer] = {}
+
+    def _camera_id(self, name: str) -> int:
+        cid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, name)
+        if cid < 0:
+            where = f"robot {self.cfg.name}"
+            raise ConfigError(where, f"cameras.{name}", f"a camera of the {self.sim.model} model", name)
+        return cid
+
+    def _initial_pose(self) -> None:
+        m, d = self.model, self.data
+        targets = {j.name: j.home for part in self.cfg.can.parts.values() for j in part.joints}
+        for name, deg in self.sim.rest.items():
+            if name in targets:
+                raise ConfigError(f"robot {self.cfg.name}", f"sim.rest.{name}", "a joint no card drives", deg)
+            targets[name] = deg
+        for jid in range(m.njnt):
+            if m.jnt_limited[jid]:
+                lo, hi = m.jnt_range[jid]
+                d.qpos[m.jnt_qposadr[jid]] = min(max(0.0, lo), hi)
+        # Actuated tendons couple several joints: solve the home pose of their joints jointly.
+        rows, rhs = [], []
+        for name, deg in targets.items():
+            if name in self.joints:
+                joint = self.joints[name]
+            else:
+                try:
+                    joint = MujocoJoint(m, d, name)
+                except ValueError as e:
+                    where = f"robot {self.cfg.name}"
+                    raise ConfigError(where, f"sim.rest.{name}", "an actuated model joint", str(e)) from None
+            row = np.zeros(m.nq)
+            row[joint.qpos_adr] = joint.coef
+            rows.append(row)
+            rhs.append(math.radians(deg))
+            joint.set_desired_position(deg)
+        if rows:
+            a = np.array(rows)
+            cols = np.flatnonzero(np.any(a != 0, axis=0))
+            sol, *_ = np.linalg.lstsq(a[:, cols], np.array(rhs), rcond=None)
+            d.qpos[cols] = sol
+        for aid in range(m.nu):
+            name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_ACTUATOR, aid)
+            if name not in targets:  # unconfigured actuators hold the starting pose
+                d.ctrl[aid] = MujocoJoint(m, d, name).read_position() * math.pi / 180
+        mujoco.mj_forward(m, d)
+
+    @property
+    def time(self) -> float:
+        """Robot time, seconds (exact multiples of 1 ms)."""
+        return self._ms * MS
+
+    @property
+    def ms(self) -> int:
+        return self._ms
+
+    def step_ms(self) -> None:
+        """Advance physics by 1 ms of robot time."""
+        self._ms += 1
+        if self._substeps:
+            mujoco.mj_step(self.model, self.data, self._substeps)
+        elif self._ms % self._every_ms == 0:
+            mujoco.mj_step(self.model, self.data)
+
+    def render(self, camera: str) -> np.ndarray:
+        """The camera's current view, HxWx3 uint8 (a new array each call)."""
+        cfg = self.cfg.cameras[camera]
+        key = (cfg.width, cfg.height)
+        if key not in self._renderers:
+            self._renderers[key] = _Renderer(self.model, cfg.width, cfg.height)
+        # mj_step leaves body poses at the start of the step: bring them to the current state.
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)
+        return self._renderers[key].render(self.data, self._cam_ids[camera], self._scene_option)
+
+    def marker_position(self) -> np.ndarray:
+        """World position of the hand marker's centre (tests and tools: where the marker really is)."""
+        mujoco.mj_kinematics(self.model, self.data)
+        return self.data.geom(MARKER).xpos.copy()
+
+    def project(self, camera: str, point: np.ndarray) -> tuple[float, float]:
+        """Pixel (x right, y down) where `point` (world frame) appears in `camera` (pinhole of its config)."""
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)
+        cid = self._cam_ids[camera]
+        rot = self.data.cam_xmat[cid].reshape(3, 3)
+        p = rot.T @ (np.asarray(point) - self.data.cam_xpos[cid])  # camera looks along -z, y up
+        cfg = self.cfg.cameras[camera]
+        cx, cy = cfg.principal_point
+        return cx + cfg.fx * p[0] / -p[2], cy - cfg.fy * p[1] / -p[2]
+
+    def close(self) -> None:
+        for r in self._renderers.values():
+            r.close()
+        self._renderers.clear()
+
+    def __enter__(self) -> World:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class _Renderer:
+    """One offscreen OpenGL context and scene, reused for every frame of a given size."""
+
+    def __init__(self, model: mujoco.MjModel, width: int, height: int):
+        self._r = mujoco.Renderer(model, height=height, width=width)
+        self._cam = mujoco.MjvCamera()
+        self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+
+    def render(self, data: mujoco.MjData, camera_id: int, option: mujoco.MjvOption) -> np.ndarray:
+        self._cam.fixedcamid = camera_id
+        self._r.update_scene(data, self._cam, option)
+        return self._r.render()
+
+    def close(self) -> None:
+        self._r.close()
+
+
+def _check_cameras(robot_cfg: RobotConfig) -> None:
+    """The simulator renders pinholes with square pixels and a centred principal point."""
+    for name, cam in robot_cfg.cameras.items():
+        where = f"robot {robot_cfg.name}"
+        if abs(cam.fx - cam.fy) > 1e-6 * cam.fy:
+            raise ConfigError(where, f"cameras.{name}.fx", f"fx == fy ({cam.fy}) in the simulator", cam.fx)
+        centre = ((cam.width - 1) / 2, (cam.height - 1) / 2)
+        if any(abs(a - b) > 1e-6 for a, b in zip(cam.principal_point, centre, strict=True)):
+            raise ConfigError(where, f"cameras.{name}.cx", f"the image centre {centre} in the simulator", cam.cx)

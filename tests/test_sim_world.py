@@ -1,0 +1,154 @@
+"""The MuJoCo world on its own (no bus, no Zenoh): models build, joints track, cameras see the marker."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from drivers.config import ConfigError
+from drivers.robot import load_robot
+from sim_bridge.world import MS, World
+
+ROOT = Path(__file__).resolve().parents[1]
+ROBOTS = {name: ROOT / "configs" / "robots" / f"{name}.yaml" for name in ("james", "icub")}
+
+
+@pytest.fixture(scope="module")
+def model_cache(tmp_path_factory) -> str:
+    """One iCub build per test module, kept out of the user's cache."""
+    return str(tmp_path_factory.mktemp("models"))
+
+
+def make_world(name: str, cache: str, *overrides: str) -> World:
+    return World(load_robot(ROBOTS[name], [f"sim.cache_dir={cache}", *overrides]))
+
+
+def green_centroid(rgb: np.ndarray) -> tuple[float, float] | None:
+    """Centre of the green pixels (the marker is the only saturated green in the scene)."""
+    r, g, b = (rgb[..., i].astype(int) for i in range(3))
+    ys, xs = np.nonzero((g > 100) & (g > 2 * r) & (g > 2 * b))
+    return (xs.mean(), ys.mean()) if len(xs) >= 5 else None
+
+
+def settle(world: World, ms: int) -> None:
+    for _ in range(ms):
+        world.step_ms()
+
+
+@pytest.mark.parametrize("name", sorted(ROBOTS))
+def test_model_has_the_configured_joints_and_cameras(name, model_cache):
+    with make_world(name, model_cache) as w:
+        assert set(w.joints) == {j.name for p in w.cfg.can.parts.values() for j in p.joints}
+        for cam, cfg in w.cfg.cameras.items():
+            fovy = w.model.cam_fovy[mujoco.mj_name2id(w.model, mujoco.mjtObj.mjOBJ_CAMERA, cam)]
+            assert cfg.fy == pytest.approx(cfg.height / 2 / math.tan(math.radians(fovy) / 2), rel=1e-6)
+        # Every joint starts at its configured home.
+        for part in w.cfg.can.parts.values():
+            for j in part.joints:
+                assert w.joints[j.name].read_position() == pytest.approx(j.home, abs=1e-6)
+
+
+@pytest.mark.parametrize("name", sorted(ROBOTS))
+def test_joints_track_set_points(name, model_cache):
+    with make_world(name, model_cache) as w:
+        rng = np.random.default_rng(4)
+        targets = {}
+        for part in w.cfg.can.parts.values():
+            for j in part.joints:
+                targets[j.name] = float(np.clip(j.home + rng.choice([-1, 1]) * rng.uniform(5, 15), j.min, j.max))
+                w.joints[j.name].set_desired_position(targets[j.name])
+        settle(w, 1500)
+        errors = {n: abs(w.joints[n].read_position() - t) for n, t in targets.items()}
+        assert max(errors.values()) < 0.5, errors
+        assert w.time == pytest.approx(1.5)
+
+
+def test_eye_version_and_vergence_couple_the_pan_joints(model_cache):
+    with make_world("icub", model_cache) as w:
+        w.joints["eyes_version"].set_desired_position(10.0)
+        w.joints["eyes_vergence"].set_desired_position(6.0)
+        settle(w, 1000)
+        pan = {s: math.degrees(w.data.joint(f"{s}_eye_pan").qpos[0]) for s in "lr"}
+        assert pan["l"] == pytest.approx(13.0, abs=0.5)  # version + vergence / 2
+        assert pan["r"] == pytest.approx(7.0, abs=0.5)  # version - vergence / 2
+        assert w.joints["eyes_version"].read_position() == pytest.approx((pan["l"] + pan["r"]) / 2, abs=1e-9)
+
+
+@pytest.mark.parametrize("name", sorted(ROBOTS))
+def test_cameras_see_the_marker_where_it_is(name, model_cache):
+    """Rendered marker centroid vs the pinhole projection of its centre (iCub: only if the head shell is hidden)."""
+    with make_world(name, model_cache) as w:
+        for cam, cfg in w.cfg.cameras.items():
+            rgb = w.render(cam)
+            assert rgb.shape == (cfg.height, cfg.width, 3) and rgb.dtype == np.uint8
+            seen = green_centroid(rgb)
+            assert seen is not None, f"{cam} does not see the marker"
+            x, y = w.project(cam, w.marker_position())
+            assert math.hypot(seen[0] - x, seen[1] - y) < 3.0, (cam, seen, (x, y))
+
+
+def test_james_marker_follows_shoulder_pitch_and_upper_arm_roll(model_cache):
+    with make_world("james", model_cache) as w:
+        start = green_centroid(w.render("eye"))
+        w.joints["r_shoulder_pitch"].set_desired_position(-45.0)  # raise the arm forward
+        settle(w, 800)
+        raised = green_centroid(w.render("eye"))
+        assert raised[1] < start[1] - 20  # up in the image
+        w.joints["r_shoulder_yaw"].set_desired_position(30.0)  # forearm swings inward (toward the body)
+        settle(w, 800)
+        inward = green_centroid(w.render("eye"))
+        assert inward[0] < raised[0] - 20  # left in the image: the body is on the camera's left
+
+
+def test_icub_eyes_turn_the_view(model_cache):
+    with make_world("icub", model_cache) as w:
+        before = {c: green_centroid(w.render(c)) for c in w.cfg.cameras}
+        w.joints["eyes_version"].set_desired_position(8.0)  # look right: the scene moves left
+        w.joints["eyes_tilt"].set_desired_position(-8.0)  # look down: the scene moves up
+        settle(w, 800)
+        for c in w.cfg.cameras:
+            after = green_centroid(w.render(c))
+            assert after[0] < before[c][0] - 15 and after[1] < before[c][1] - 15, (c, before[c], after)
+
+
+@pytest.mark.parametrize(("timestep", "physics_steps"), [(0.0005, 20), (0.002, 5)])
+def test_physics_step_divides_or_is_a_multiple_of_1ms(timestep, physics_steps, model_cache):
+    with make_world("james", model_cache, f"sim.timestep={timestep}") as w:
+        settle(w, 10)
+        assert w.time == pytest.approx(10 * MS)
+        assert w.data.time == pytest.approx(physics_steps * timestep)
+
+
+@pytest.mark.parametrize(
+    ("override", "field"),
+    [
+        ("sim.timestep=0.0007", "sim"),
+        ("sim.model=pepper", "sim.model"),
+        ("sim.realtime_factor=fast", "sim.realtime_factor"),
+        ("sim.rest.r_elbow=10", "sim.rest.r_elbow"),  # a joint its card drives
+        ("sim.rest.no_such_joint=1", "sim.rest.no_such_joint"),
+        ("cameras.eye.fx=300", "cameras.eye.fx"),
+    ],
+)
+def test_bad_sim_config_names_the_field(override, field, model_cache):
+    with pytest.raises(ConfigError) as e:
+        make_world("james", model_cache, override)
+    assert e.value.field == field
+
+
+def test_icub_model_is_cached_per_build_inputs(tmp_path):
+    first = make_world("icub", str(tmp_path))
+    first.close()
+    files = sorted(tmp_path.glob("icub-*.mjb"))
+    assert len(files) == 1
+    stamp = files[0].stat().st_mtime_ns
+    again = make_world("icub", str(tmp_path))  # from the cache: the file is not rewritten
+    assert again.model.nu == first.model.nu
+    again.close()
+    assert files[0].stat().st_mtime_ns == stamp
+    make_world("icub", str(tmp_path), "sim.marker.radius=0.02").close()
+    assert len(list(tmp_path.glob("icub-*.mjb"))) == 2
