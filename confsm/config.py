@@ -181,17 +181,18 @@ class PlanarConfig:
 
     Links rotate in a vertical plane seen face-on by a pinhole camera at `distance`; joint 0 at
     `base` (metres in the plane, y up). Joint angles in degrees, relative to the previous link;
-    0 points straight up. The defaults are our choice: the marker can reach 50 of the 64 cells of an
-    8x8 grid over a 320x240 image and leaves the image in about a quarter of the joint range.
+    0 points straight up. The defaults are our choice, James-like: a narrow joint box (60 and 80 deg,
+    like the James config) moving the marker 3-5 px per degree over 41 of the 64 cells of an 8x8
+    grid on a 320x240 image; the marker leaves the image in about a tenth of the joint box.
     """
 
-    links: list[float] = field(default_factory=lambda: [0.4, 0.3])
-    joint_min: list[float] = field(default_factory=lambda: [-90.0, 0.0])
-    joint_max: list[float] = field(default_factory=lambda: [90.0, 150.0])
-    home: list[float] = field(default_factory=lambda: [0.0, 90.0])
-    base: list[float] = field(default_factory=lambda: [0.0, -0.3])
+    links: list[float] = field(default_factory=lambda: [0.3, 0.3])
+    joint_min: list[float] = field(default_factory=lambda: [-30.0, 20.0])
+    joint_max: list[float] = field(default_factory=lambda: [30.0, 100.0])
+    home: list[float] = field(default_factory=lambda: [0.0, 60.0])
+    base: list[float] = field(default_factory=lambda: [-0.2, -0.4])
     distance: float = 1.0  # camera to plane, metres
-    focal: float = 300.0  # pixels
+    focal: float = 600.0  # pixels
     width: int = 320
     height: int = 240
     noise_px: float = 0.0  # Gaussian pixel noise on the observed marker, standard deviation

@@ -1,0 +1,301 @@
+"""The epoch loop (paper Fig. 3, Table III): E x (K exploration steps on line, L learning iterations off line).
+
+`run_experiment` drives one environment per task. In each epoch every task explores its K steps
+in its own thread (tasks run concurrently, each environment pacing itself in robot time), then
+every task trains Phi and Psi for L iterations on all its samples so far. Epoch 0 is the
+untrained state, recorded before any step so that figures can start from it.
+
+The run folder (`out_dir`):
+- `config.yaml`: the config used;
+- `samples.sqlite`: every step, committed as it is taken (`confsm/store.py`);
+- `checkpoints/epoch_NNN.pt`: weights, confidences, RNG states and the run's history, per epoch;
+- `metrics.jsonl`: one JSON object per epoch: `epoch`, `wall_time` (s, cumulative over sessions),
+  `explore_s`, `learn_s`, `eval_s`, and `tasks: {name: {...}}` with the counts, confidences,
+  coverages and losses of `TaskLearner.metrics()`, `us_per_iteration` (one iteration trains Phi
+  and Psi together), and whatever the evaluators returned;
+- `confidence.npz`: per task, the control and prediction maps at the end of every epoch
+  (`<task>.control`, `<task>.prediction`: epochs x grid; `<task>.epochs`);
+- the figures (`confsm/figures.py`).
+
+Resume (`resume=True`): the last checkpoint is loaded, the samples stored after it are replayed
+(their confidence updates are re-applied from the stored errors, so C is as it was) and the
+interrupted epoch goes on from the number of steps already stored. The exploration RNG continues
+from the checkpoint, so a resumed run is not step-for-step identical to an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import time
+from collections.abc import Callable, Iterable, Mapping
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import yaml
+
+from confsm.config import ExperimentConfig
+from confsm.env import Environment
+from confsm.learner import TaskLearner
+from confsm.progress import Progress
+from confsm.store import (
+    SampleStore,
+    atomic_write_bytes,
+    checkpoint_path,
+    latest_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+)
+from drivers import config as _config
+
+Evaluator = Callable[[TaskLearner, Environment, int], Mapping[str, Any]]
+
+STORE, CHECKPOINTS, METRICS, CONFIDENCE, CONFIG = (
+    "samples.sqlite",
+    "checkpoints",
+    "metrics.jsonl",
+    "confidence.npz",
+    "config.yaml",
+)
+
+
+def _plain(v: Any) -> Any:
+    """JSON- and weights_only-safe values (numpy scalars and arrays to Python)."""
+    if isinstance(v, Mapping):
+        return {str(k): _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return [_plain(x) for x in v]
+    if isinstance(v, (np.floating, float)):
+        return None if math.isnan(float(v)) else float(v)
+    if isinstance(v, (np.integer, np.bool_)):
+        return v.item()
+    return v
+
+
+def make_learners(cfg: ExperimentConfig) -> dict[str, TaskLearner]:
+    """One learner per task, seeded from the experiment seed and the task's position."""
+    seeds = np.random.SeedSequence(cfg.seed).spawn(len(cfg.tasks))
+    return {name: TaskLearner(name, t, ss) for (name, t), ss in zip(cfg.tasks.items(), seeds, strict=True)}
+
+
+class _Run:
+    def __init__(self, cfg, envs, out_dir, progress, evaluators):
+        missing = set(cfg.tasks) - set(envs)
+        if missing:
+            raise ValueError(f"no environment for task(s) {sorted(missing)}")
+        for name, t in cfg.tasks.items():
+            env = envs[name]
+            if env.state_dim != t.state_dim or env.motor_dim != t.motor_dim:
+                raise ValueError(
+                    f"task {name}: environment has state {env.state_dim}-D and motor {env.motor_dim}-D, "
+                    f"the config {t.state_dim}-D and {t.motor_dim}-D"
+                )
+        self.cfg, self.envs, self.out = cfg, envs, Path(out_dir)
+        self.progress = Progress(progress)
+        self.evaluators = list(evaluators)
+        self.learners = make_learners(cfg)
+        self.metrics: list[dict] = []
+        self.snapshots: dict[str, dict[str, list]] = {
+            n: {"epochs": [], "control": [], "prediction": []} for n in cfg.tasks
+        }
+        self.store: SampleStore | None = None
+
+    # --- start or resume ---------------------------------------------------------------------
+    def open(self, resume: bool) -> tuple[int, dict[str, int]]:
+        """Returns the first epoch to run and, per task, the steps of it already stored."""
+        (self.out / CHECKPOINTS).mkdir(parents=True, exist_ok=True)
+        cfg_file = self.out / CONFIG
+        ckpt = latest_checkpoint(self.out / CHECKPOINTS) if resume else None
+        store_exists = (self.out / STORE).exists()
+        if not resume and (store_exists or latest_checkpoint(self.out / CHECKPOINTS)):
+            raise FileExistsError(f"{self.out} already holds a run: resume it or choose another folder")
+        mine = _config.to_dict(self.cfg)
+        if ckpt is not None and cfg_file.exists():
+            saved = yaml.safe_load(cfg_file.read_text())
+            if {k: v for k, v in saved.items() if k != "epochs"} != {k: v for k, v in mine.items() if k != "epochs"}:
+                raise ValueError(f"{cfg_file} differs from this config (only 'epochs' may change on resume)")
+        atomic_write_bytes(cfg_file, yaml.safe_dump(mine, sort_keys=False).encode())
+        self.store = SampleStore(self.out / STORE)
+        if ckpt is None:
+            self.store.delete_after(-1)  # a run killed before its first checkpoint took no steps
+            return 0, {n: 0 for n in self.learners}
+        state = load_checkpoint(ckpt)
+        done_epoch = int(state["epoch"])
+        torch.set_rng_state(state["torch_rng"])
+        self.metrics = list(state["history"]["metrics"])
+        self.snapshots = {n: {k: list(v) for k, v in snap.items()} for n, snap in state["history"]["snapshots"].items()}
+        started = {}
+        for name, learner in self.learners.items():
+            learner.load_state_dict(state["tasks"][name])
+            learner.start_epoch()
+            for rec in self.store.records(name):
+                if rec.epoch <= done_epoch:
+                    learner.add_sample(rec)
+                else:
+                    learner.apply(rec)  # replay: confidence, coverage, give-up counts, epoch counters
+            kept = self.store.count(name) - learner.epoch_stats["steps"]
+            if kept != state["tasks"][name]["total_steps"]:
+                raise RuntimeError(
+                    f"{self.out / STORE}: task {name} has {kept} steps up to epoch {done_epoch}, "
+                    f"its checkpoint counted {state['tasks'][name]['total_steps']}"
+                )
+            started[name] = learner.epoch_stats["steps"]
+        self._write_metrics()
+        self.progress.line(
+            f"resumed {self.out} after epoch {done_epoch}: "
+            + ", ".join(f"{n} {k} steps of epoch {done_epoch + 1} replayed" for n, k in started.items())
+        )
+        return done_epoch + 1, started
+
+    # --- one epoch ---------------------------------------------------------------------------
+    def explore(self, epoch: int, started: dict[str, int]) -> None:
+        def run(name: str) -> None:
+            learner, env = self.learners[name], self.envs[name]
+            k_total = self.cfg.steps(name)
+            s = env.observe()
+            for step in range(started[name], k_total):
+                choice = learner.choose(s)
+                tr = env.step(choice.u)
+                rec = learner.make_record(tr, choice, epoch, step)
+                learner.apply(rec)
+                self.store.add(rec)
+                s = tr.s_next
+                st = learner.epoch_stats
+                self.progress.live(
+                    f"epoch {epoch}/{self.cfg.epochs} {name} step {step + 1}/{k_total} "
+                    f"S-space {st['s_space'] / st['steps']:.0%} C {learner.control.mean():.3f}"
+                )
+
+        names = [n for n in self.learners if started[n] < self.cfg.steps(n)]
+        if len(names) == 1:
+            run(names[0])
+        elif names:
+            with ThreadPoolExecutor(max_workers=len(names), thread_name_prefix="confsm-task") as pool:
+                for f in [pool.submit(run, n) for n in names]:
+                    f.result()  # re-raises a task's error
+
+    def evaluate(self, epoch: int) -> dict[str, dict]:
+        out: dict[str, dict] = {}
+        for name, learner in self.learners.items():
+            env, res = self.envs[name], {}
+            if self.evaluators:
+                q = env.joint_positions()
+                for ev in self.evaluators:
+                    res.update(ev(learner, env, epoch))
+                env.move_to(q)  # exploration goes on from where it was
+            out[name] = res
+        return out
+
+    def record(self, epoch: int, explore_s: float, learn_s: dict[str, float], eval_s: float, evals: dict) -> dict:
+        prev = self.metrics[-1]["wall_time"] if self.metrics else 0.0
+        line = {
+            "epoch": epoch,
+            "wall_time": prev + explore_s + sum(learn_s.values()) + eval_s,
+            "explore_s": explore_s,
+            "learn_s": sum(learn_s.values()),
+            "eval_s": eval_s,
+            "tasks": {},
+        }
+        for name, learner in self.learners.items():
+            m = learner.metrics()
+            it = self.cfg.iterations if epoch > 0 and learner.n_samples else 0
+            m["us_per_iteration"] = learn_s[name] / it * 1e6 if it else None
+            m.update(evals[name])
+            line["tasks"][name] = m
+            snap = self.snapshots[name]
+            snap["epochs"].append(epoch)
+            snap["control"].append(torch.from_numpy(learner.control.values.copy()))
+            snap["prediction"].append(torch.from_numpy(learner.prediction.values.copy()))
+        line = _plain(line)
+        self.metrics.append(line)
+        save_checkpoint(
+            checkpoint_path(self.out / CHECKPOINTS, epoch),
+            {
+                "epoch": epoch,
+                "tasks": {n: lr.state_dict() for n, lr in self.learners.items()},
+                "torch_rng": torch.get_rng_state(),
+                "history": {"metrics": self.metrics, "snapshots": self.snapshots},
+            },
+        )
+        self._write_metrics()
+        self._write_confidence()
+        return line
+
+    def _write_metrics(self) -> None:
+        text = "".join(json.dumps(m) + "\n" for m in self.metrics)
+        atomic_write_bytes(self.out / METRICS, text.encode())
+
+    def _write_confidence(self) -> None:
+        arrays = {}
+        for name, snap in self.snapshots.items():
+            arrays[f"{name}.epochs"] = np.asarray(snap["epochs"])
+            arrays[f"{name}.control"] = np.stack([t.numpy() for t in snap["control"]])
+            arrays[f"{name}.prediction"] = np.stack([t.numpy() for t in snap["prediction"]])
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        atomic_write_bytes(self.out / CONFIDENCE, buf.getvalue())
+
+    def report(self, line: dict) -> None:
+        for name, m in line["tasks"].items():
+            us = m["us_per_iteration"]
+            self.progress.line(
+                f"epoch {line['epoch']:3d}/{self.cfg.epochs} {name}: samples {m['samples']} "
+                f"(valid {m['valid_samples']}), S-space {m['s_space_steps']}/{m['epoch_steps']}, "
+                f"C control {m['control_confidence']:.3f} prediction {m['prediction_confidence']:.3f}, "
+                f"coverage {m['confidence_coverage']:.2f}, visited {m['visited_coverage']:.2f}"
+                + (f", learn {us:.0f} us/it" if us else "")
+                + f"  [{line['wall_time']:.1f} s]"
+            )
+
+
+def run_experiment(
+    cfg: ExperimentConfig,
+    envs: Mapping[str, Environment],
+    out_dir: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    evaluators: Iterable[Evaluator] = (),
+) -> list[dict]:
+    """Run (or resume) the experiment; returns the per-epoch metrics (as in metrics.jsonl).
+
+    `envs` maps each task name to its environment (the caller opens and closes them).
+    `evaluators` are called after each epoch's learning (and at epoch 0) as
+    `evaluator(task_learner, env, epoch) -> dict`, merged into that task's metrics; the arm is
+    moved back to where it was afterwards.
+    """
+    from confsm.figures import write_run_figures  # matplotlib only when a run is written
+
+    run = _Run(cfg, envs, out_dir, progress, evaluators)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # small matrices: threading costs more than it gives
+    try:
+        first, started = run.open(resume)
+        for epoch in range(first, cfg.epochs + 1):
+            if not (epoch == first and any(started.values())):
+                for learner in run.learners.values():
+                    learner.start_epoch()
+            t0 = time.perf_counter()
+            if epoch > 0:
+                run.explore(epoch, started)
+            started = {n: 0 for n in started}
+            t1 = time.perf_counter()
+            learn_s = {}
+            for name, learner in run.learners.items():
+                t = time.perf_counter()
+                if epoch > 0:
+                    learner.learn(cfg.iterations)
+                learn_s[name] = time.perf_counter() - t
+            t2 = time.perf_counter()
+            evals = run.evaluate(epoch)
+            line = run.record(epoch, t1 - t0, learn_s, time.perf_counter() - t2, evals)
+            run.report(line)
+        write_run_figures(run.out)
+        return run.metrics
+    finally:
+        torch.set_num_threads(threads)
+        if run.store is not None:
+            run.store.close()

@@ -1,0 +1,214 @@
+"""One task's learner: Phi and Psi, the control and prediction confidences, and the explorer.
+
+A step is turned into a `StepRecord` by `make_record` (errors of the current models on the step
+just executed) and then `apply`-ed (confidence, coverage, training sample). `apply` is also how a
+resumed run replays the steps stored after its last checkpoint, so C comes back exactly.
+
+Our choice where the paper is silent: the confidence cell of a step is the cell of the state the
+command was issued from (`s[t]`, before the step): it is the cell whose C decided between U- and
+S-space, and what the step says is how well the models work from there.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from confsm.confidence import ConfidenceMap, GlobalConfidence, normalised
+from confsm.config import TaskConfig
+from confsm.env import Transition
+from confsm.exploration import Choice, Explorer
+from confsm.mlp import SensorimotorModels
+from confsm.store import StepRecord
+
+
+class TaskLearner:
+    """Everything learned and decided for one task; `seed` is a `SeedSequence` (or an int)."""
+
+    def __init__(self, name: str, cfg: TaskConfig, seed: np.random.SeedSequence | int = 0):
+        self.name, self.cfg = name, cfg
+        ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
+        init_ss, explore_ss, train_ss = ss.spawn(3)
+        low, high = np.asarray(cfg.state_low, float), np.asarray(cfg.state_high, float)
+        m = cfg.motor
+        u_low, u_high = np.full(cfg.motor_dim, m.low * m.gain), np.full(cfg.motor_dim, m.high * m.gain)
+        self.models = SensorimotorModels(low, high, u_low, u_high, cfg.network, int(init_ss.generate_state(1)[0]))
+        grid = cfg.confidence.grid
+        self.control, self.prediction = ConfidenceMap(grid, low, high), ConfidenceMap(grid, low, high)
+        self.control_global, self.prediction_global = GlobalConfidence(), GlobalConfidence()
+        self.explore_rng = np.random.default_rng(explore_ss)
+        self.train_rng = np.random.default_rng(train_ss)
+        self.explorer = Explorer(cfg.exploration, m, cfg.motor_dim, low, high, self.explore_rng)
+        self._s: list[np.ndarray] = []
+        self._u: list[np.ndarray] = []
+        self._ds: list[np.ndarray] = []
+        self.total_steps = 0
+        self.epoch_stats = self._zero_stats()
+
+    @staticmethod
+    def _zero_stats() -> dict[str, int]:
+        return {"steps": 0, "valid": 0, "s_space": 0, "clipped": 0}
+
+    def start_epoch(self) -> None:
+        self.epoch_stats = self._zero_stats()
+
+    # --- exploration -------------------------------------------------------------------------
+    def p_s_space(self, s: np.ndarray | None) -> float:
+        """The probability of an S-space step from `s`: C of its cell, or the global C."""
+        if s is None:
+            return 0.0
+        if self.cfg.confidence.kind == "global":
+            return self.control_global.value
+        return self.control[self.control.cell(s)]
+
+    def choose(self, s: np.ndarray | None) -> Choice:
+        return self.explorer.choose(s, self.p_s_space(s), self.control, self.models.control)
+
+    def make_record(self, tr: Transition, choice: Choice, epoch: int, step: int) -> StepRecord:
+        """The stored form of a step, with the current models' errors on it (eq. 8, 9-10)."""
+        e_u = e_s = e_p = None
+        cell = None
+        ds = tr.ds
+        if tr.s is not None:
+            cell = self.control.index(self.control.cell(tr.s))
+        if tr.valid:
+            e_u = float(np.linalg.norm(self.models.control(tr.s, ds) - tr.u_executed))
+            e_s = float(np.linalg.norm(self.models.predict(tr.s, tr.u_executed) - ds))
+            if choice.goal is not None:
+                e_p = float(np.linalg.norm(choice.goal - tr.s_next))
+        ex = self.cfg.exploration
+        scored = (
+            tr.valid and not (ex.score_only_u_space and choice.mode == "S") and not (ex.skip_clipped and tr.clipped)
+        )
+        return StepRecord(
+            task=self.name,
+            epoch=epoch,
+            step=step,
+            time=float(tr.time),
+            s=tr.s,
+            s_next=tr.s_next,
+            u_cmd=np.asarray(tr.u_commanded, float),
+            u=np.asarray(tr.u_executed, float),
+            ds=ds,
+            mode=choice.mode,
+            goal=choice.goal,
+            goal_cell=None if choice.goal_cell is None else self.control.index(choice.goal_cell),
+            clipped=bool(tr.clipped),
+            valid=tr.valid,
+            e_u=e_u,
+            e_s=e_s,
+            e_p=e_p,
+            cell=cell,
+            scored=bool(scored),
+            c_control=None,
+            c_prediction=None,
+        )
+
+    def apply(self, rec: StepRecord) -> None:
+        """Take a step into account: confidence (eq. 11-12, if scored), coverage, give-up counts, sample.
+
+        Fills `rec.c_control` / `rec.c_prediction` with the step cell's confidences afterwards.
+        """
+        c = self.cfg.confidence
+        if rec.cell is not None:
+            cell = self.control.unravel(rec.cell)
+            if rec.scored:
+                cu, cs = normalised(rec.e_u, c.sigma_u), normalised(rec.e_s, c.sigma_s)
+                self.control.update(cell, cu, c.alpha)
+                self.prediction.update(cell, cs, c.alpha)
+                self.control_global.update(cu, c.alpha)
+                self.prediction_global.update(cs, c.alpha)
+            if rec.valid:
+                self.control.visit(cell)
+                self.prediction.visit(cell)
+            rec.c_control, rec.c_prediction = self.control[cell], self.prediction[cell]
+        goal_cell = None if rec.goal_cell is None else self.control.unravel(rec.goal_cell)
+        self.explorer.record(rec.mode, goal_cell, rec.clipped)
+        self.add_sample(rec)
+        st = self.epoch_stats
+        st["steps"] += 1
+        st["valid"] += int(rec.valid)
+        st["s_space"] += int(rec.mode == "S")
+        st["clipped"] += int(rec.clipped)
+
+    def add_sample(self, rec: StepRecord) -> None:
+        """Count the step and, if both states were seen, keep it as training data."""
+        self.total_steps += 1
+        if rec.valid:
+            self._s.append(rec.s)
+            self._u.append(rec.u)
+            self._ds.append(rec.ds)
+
+    # --- learning ----------------------------------------------------------------------------
+    @property
+    def n_samples(self) -> int:
+        return len(self._s)
+
+    def samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """All training samples so far: states, executed commands, state changes (rows)."""
+        ns, nm = self.cfg.state_dim, self.cfg.motor_dim
+        if not self._s:
+            return np.zeros((0, ns)), np.zeros((0, nm)), np.zeros((0, ns))
+        return np.array(self._s), np.array(self._u), np.array(self._ds)
+
+    def learn(self, iterations: int) -> None:
+        """L iterations of off-line learning of Phi and Psi on all samples so far."""
+        if self._s:
+            self.models.fit(*self.samples(), iterations, self.train_rng)
+
+    def metrics(self) -> dict:
+        losses = self.models.losses(*self.samples()) if self._s else {"phi": None, "psi": None}
+        st = self.epoch_stats
+        return {
+            "samples": self.total_steps,
+            "valid_samples": self.n_samples,
+            "epoch_steps": st["steps"],
+            "epoch_valid": st["valid"],
+            "s_space_steps": st["s_space"],
+            "clipped_steps": st["clipped"],
+            "control_confidence": self.control.mean(),
+            "prediction_confidence": self.prediction.mean(),
+            "control_confidence_global": self.control_global.value,
+            "prediction_confidence_global": self.prediction_global.value,
+            "confidence_coverage": self.control.coverage(),
+            "prediction_coverage": self.prediction.coverage(),
+            "visited_coverage": self.control.visited(),
+            "loss_phi": losses["phi"],
+            "loss_psi": losses["psi"],
+            "given_up_cells": len(self.explorer.given_up),
+        }
+
+    # --- checkpoints -------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """Weights, confidences, give-up counts and RNG states: plain values for `weights_only` loading."""
+        ex = self.explorer
+        return {
+            "models": {k: v.clone() for k, v in self.models.bank.state_dict().items()},
+            "control": torch.from_numpy(self.control.values.copy()),
+            "prediction": torch.from_numpy(self.prediction.values.copy()),
+            "visits": torch.from_numpy(self.control.visits.copy()),
+            "control_global": self.control_global.value,
+            "prediction_global": self.prediction_global.value,
+            "clipped_tries": [[self.control.index(c), n] for c, n in ex.clipped_tries.items()],
+            "given_up": sorted(self.control.index(c) for c in ex.given_up),
+            "explore_rng": self.explore_rng.bit_generator.state,
+            "train_rng": self.train_rng.bit_generator.state,
+            "total_steps": self.total_steps,
+        }
+
+    def load_state_dict(self, d: dict) -> None:
+        """Restore a checkpoint; training samples are not in it (they come back from the store)."""
+        self.models.bank.load_state_dict(d["models"])
+        self.control.values[...] = d["control"].numpy()
+        self.prediction.values[...] = d["prediction"].numpy()
+        self.control.visits[...] = d["visits"].numpy()
+        self.prediction.visits[...] = d["visits"].numpy()
+        self.control_global.value = float(d["control_global"])
+        self.prediction_global.value = float(d["prediction_global"])
+        ex = self.explorer
+        ex.clipped_tries = {self.control.unravel(i): int(n) for i, n in d["clipped_tries"]}
+        ex.given_up = {self.control.unravel(i) for i in d["given_up"]}
+        self.explore_rng.bit_generator.state = d["explore_rng"]
+        self.train_rng.bit_generator.state = d["train_rng"]
+        self.total_steps = 0  # recounted by add_sample/apply while the store is read back
+        self._s, self._u, self._ds = [], [], []

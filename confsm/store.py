@@ -1,0 +1,192 @@
+"""Nothing lost: every step committed to SQLite as it is taken, and atomic per-epoch checkpoints.
+
+The sample store is SQLite in WAL mode with `synchronous=FULL`: each commit is fsynced, so a row
+survives not only a killed process (which WAL with NORMAL already guarantees) but also a power
+cut on a real robot. It costs about 0.3 ms per commit here, against one step per robot second.
+Vectors are stored as JSON text (NULL when the marker was not visible) so the database is
+readable with the `sqlite3` shell. One connection is shared by the task threads behind a lock.
+
+Checkpoints are `torch.save` files written to a temporary name, fsynced and renamed
+(`os.replace`), loaded with `torch.load(weights_only=True)`: they hold only tensors and plain
+Python values (RNG states as dicts of ints).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import sqlite3
+import threading
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS samples (
+    id INTEGER PRIMARY KEY,
+    task TEXT NOT NULL,
+    epoch INTEGER NOT NULL,
+    step INTEGER NOT NULL,
+    time REAL NOT NULL,
+    s TEXT, s_next TEXT, u_cmd TEXT NOT NULL, u TEXT NOT NULL, ds TEXT,
+    mode TEXT NOT NULL,
+    goal TEXT,
+    goal_cell INTEGER,
+    clipped INTEGER NOT NULL,
+    valid INTEGER NOT NULL,
+    e_u REAL, e_s REAL, e_p REAL,
+    cell INTEGER,
+    scored INTEGER NOT NULL,
+    c_control REAL, c_prediction REAL,
+    UNIQUE (task, epoch, step)
+)
+"""
+
+_VECTORS = ("s", "s_next", "u_cmd", "u", "ds", "goal")
+
+
+@dataclass
+class StepRecord:
+    """One exploration step as stored.
+
+    `mode` is "U" or "S"; `goal` the S-space desired state and `goal_cell` its flat cell index
+    (neighbour generators). `e_u` (eq. 8), `e_s` (prediction error) and `e_p` (eq. 9-10: distance
+    from the goal to the reached state, S-space steps) are None when not defined. `cell` is the
+    flat confidence-grid index of `s`; `scored` says whether the step updated the confidence,
+    and `c_control`, `c_prediction` are that cell's confidences after the step.
+    """
+
+    task: str
+    epoch: int
+    step: int
+    time: float
+    s: np.ndarray | None
+    s_next: np.ndarray | None
+    u_cmd: np.ndarray
+    u: np.ndarray
+    ds: np.ndarray | None
+    mode: str
+    goal: np.ndarray | None
+    goal_cell: int | None
+    clipped: bool
+    valid: bool
+    e_u: float | None
+    e_s: float | None
+    e_p: float | None
+    cell: int | None
+    scored: bool
+    c_control: float | None
+    c_prediction: float | None
+
+
+_COLUMNS = [f.name for f in fields(StepRecord)]
+
+
+def _encode(name: str, v: Any) -> Any:
+    if name in _VECTORS:
+        return None if v is None else json.dumps([float(x) for x in v])
+    if isinstance(v, (bool, np.bool_)):
+        return int(v)
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    return v
+
+
+def _decode(name: str, v: Any) -> Any:
+    if name in _VECTORS:
+        return None if v is None else np.asarray(json.loads(v), dtype=float)
+    if name in ("clipped", "valid", "scored"):
+        return bool(v)
+    return v
+
+
+class SampleStore:
+    """The run's samples, one row per step, committed as it is written."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self._lock = threading.Lock()
+        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=FULL")
+        self._db.execute(_SCHEMA)
+
+    def add(self, rec: StepRecord) -> None:
+        row = [_encode(n, getattr(rec, n)) for n in _COLUMNS]
+        sql = f"INSERT INTO samples ({', '.join(_COLUMNS)}) VALUES ({', '.join('?' * len(_COLUMNS))})"
+        with self._lock:
+            self._db.execute(sql, row)  # autocommit: one transaction per row
+
+    def records(self, task: str | None = None, min_epoch: int = 0) -> list[StepRecord]:
+        """Stored steps in the order they were taken, optionally of one task and from `min_epoch` on."""
+        sql = f"SELECT {', '.join(_COLUMNS)} FROM samples WHERE epoch >= ?"
+        args: list[Any] = [min_epoch]
+        if task is not None:
+            sql += " AND task = ?"
+            args.append(task)
+        with self._lock:
+            rows = self._db.execute(sql + " ORDER BY id", args).fetchall()
+        return [StepRecord(**{n: _decode(n, v) for n, v in zip(_COLUMNS, r, strict=True)}) for r in rows]
+
+    def count(self, task: str | None = None, epoch: int | None = None) -> int:
+        sql, args = "SELECT COUNT(*) FROM samples WHERE 1", []
+        if task is not None:
+            sql, args = sql + " AND task = ?", [*args, task]
+        if epoch is not None:
+            sql, args = sql + " AND epoch = ?", [*args, epoch]
+        with self._lock:
+            return int(self._db.execute(sql, args).fetchone()[0])
+
+    def delete_after(self, epoch: int) -> int:
+        """Remove rows of epochs after `epoch` (a fresh start over an old folder); returns how many."""
+        with self._lock:
+            return self._db.execute("DELETE FROM samples WHERE epoch > ?", (epoch,)).rowcount
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    def __enter__(self) -> SampleStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write `data` to `path` so that a reader sees the old file or the new one, never a part."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    dfd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dfd)  # make the rename itself durable
+    finally:
+        os.close(dfd)
+
+
+def save_checkpoint(path: str | Path, state: dict) -> None:
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    return torch.load(path, weights_only=True)
+
+
+def checkpoint_path(folder: str | Path, epoch: int) -> Path:
+    return Path(folder) / f"epoch_{epoch:03d}.pt"
+
+
+def latest_checkpoint(folder: str | Path) -> Path | None:
+    found = sorted(Path(folder).glob("epoch_[0-9][0-9][0-9].pt"))
+    return found[-1] if found else None

@@ -1,0 +1,78 @@
+"""The paper's MLP: hand-written gradients match autograd, padding is inert, Psi learns a linear map."""
+
+import numpy as np
+import pytest
+import torch
+
+from confsm.config import NetworkConfig
+from confsm.mlp import MLPBank, SensorimotorModels
+
+
+def autograd_step(w1, w2, x, t, eta, tau, n_in, n_out):
+    """One plain gradient-descent step on 0.5 * mean |y - t|^2 of one network, via autograd (eq. 13-14)."""
+    w1 = w1.clone().requires_grad_(True)
+    w2 = w2.clone().requires_grad_(True)
+    h = torch.tanh((x @ w1[:n_in] + w1[-1]) / tau)
+    y = (h @ w2[:-1] + w2[-1])[:, :n_out]
+    loss = 0.5 * ((y - t) ** 2).sum(1).mean()
+    loss.backward()
+    with torch.no_grad():
+        return w1 - eta * w1.grad, w2 - eta * w2.grad
+
+
+@pytest.mark.parametrize("tau", [1.0, 0.7])
+def test_manual_gradients_match_autograd(tau):
+    torch.manual_seed(0)
+    n_in, n_out, count, batch = [4, 3], [2, 1], 20, 5
+    bank = MLPBank(n_in, n_out, hidden=7, tau=tau, init_range=1.0, seed=3)
+    xs = [torch.rand(count, k) * 2 - 1 for k in n_in]
+    ts = [torch.rand(count, k) * 2 - 1 for k in n_out]
+    w1, w2 = bank.w1.detach().clone(), bank.w2.detach().clone()
+    idx = torch.from_numpy(np.random.default_rng(9).integers(0, count, batch))
+    bank.fit(xs, ts, iterations=1, batch_size=batch, eta=0.05, rng=np.random.default_rng(9))
+    for k in range(2):
+        e1, e2 = autograd_step(w1[k], w2[k], xs[k][idx], ts[k][idx], 0.05, tau, n_in[k], n_out[k])
+        # Rows/columns of padding are not part of network k; they must stay zero.
+        torch.testing.assert_close(bank.w1[k, : n_in[k]], e1[: n_in[k]])
+        torch.testing.assert_close(bank.w1[k, -1], e1[-1])
+        torch.testing.assert_close(bank.w2[k, :, : n_out[k]], e2[:, : n_out[k]])
+    assert torch.all(bank.w1[1, 3] == 0) and torch.all(bank.w2[1, :, 1:] == 0)
+
+
+def test_padded_networks_train_as_if_alone():
+    torch.manual_seed(1)
+    xs = [torch.rand(30, 4) * 2 - 1, torch.rand(30, 2) * 2 - 1]
+    ts = [torch.rand(30, 1), torch.rand(30, 3)]
+    both = MLPBank([4, 2], [1, 3], hidden=9, seed=5)
+    alone = MLPBank([2], [3], hidden=9, seed=5)
+    alone.w1.data[0] = both.w1.data[1, [0, 1, 4]]
+    alone.w2.data[0] = both.w2.data[1]
+    both.fit(xs, ts, 50, 4, 0.05, np.random.default_rng(2))
+    alone.fit(xs[1:], ts[1:], 50, 4, 0.05, np.random.default_rng(2))
+    torch.testing.assert_close(both(1, xs[1]), alone(0, xs[1]))
+
+
+def test_weights_start_uniform_in_init_range():
+    bank = MLPBank([4, 4], [2, 2], hidden=100, init_range=0.3, seed=0)
+    w = torch.cat([bank.w1.flatten(), bank.w2.flatten()])
+    assert w.abs().max() <= 0.3 and w.abs().max() > 0.29
+    assert abs(float(w.mean())) < 0.02
+
+
+def test_psi_learns_a_known_linear_map():
+    """ds = J u on a 320x240 state range; after training Psi inverts J to a small error."""
+    rng = np.random.default_rng(0)
+    jac = np.array([[3.0, 1.0], [-0.5, 2.5]])  # pixels per degree
+    s = rng.uniform([0, 0], [320, 240], (400, 2))
+    u = rng.uniform(-5, 5, (400, 2))
+    models = SensorimotorModels([0, 0], [320, 240], [-5, -5], [5, 5], NetworkConfig(), seed=1)
+    st, ut = rng.uniform([0, 0], [320, 240], (200, 2)), rng.uniform(-5, 5, (200, 2))
+    before = np.linalg.norm(models.control(st, ut @ jac.T) - ut, axis=1).mean()
+    models.fit(s, u, u @ jac.T, iterations=6000, rng=rng)
+    err_u = np.linalg.norm(models.control(st, ut @ jac.T) - ut, axis=1).mean()
+    err_s = np.linalg.norm(models.predict(st, ut) - ut @ jac.T, axis=1).mean()
+    assert before > 5.0
+    assert err_u < 0.4  # degrees, of commands spanning +-5
+    assert err_s < 2.5  # pixels, of steps up to 20
+    one = models.control(st[0], ut[0] @ jac.T)
+    assert one.shape == (2,)
