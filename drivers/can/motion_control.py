@@ -1,0 +1,468 @@
+"""The host motor driver: a YARP-like position-control interface over the iCub CAN protocol.
+
+`MotionControl` drives one part (a list of joints, in config order) through the boards
+that carry them, in degrees. It is the counterpart of YARP's IPositionControl /
+IEncoders / IControlMode on a `CanBusMotionControl` device:
+
+    with MotionControl("right_arm", cfg.can.parts["right_arm"].joints, bus) as mc:
+        mc.set_control_mode("position")
+        mc.position_move([10.0, -20.0])
+        mc.wait_motion_done(timeout=5.0)
+        deg, stamps = mc.encoders()
+
+A receiver thread keeps the latest POSITION broadcast of every joint (stamped with
+`clock()` on reception), the latest STATUS of every board, and the replies to queries.
+Timeouts (`reply_timeout`, `stale_after`, `wait_motion_done(timeout)`) are wall seconds;
+stamps and the 80 ms command-rate warning use `clock`, which may be robot time.
+Every error is a `MotionControlError` naming the part, the joint and the reason.
+The driver does not shut the bus down: whoever opened it does.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+import warnings
+from collections import Counter
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+
+import can
+import numpy as np
+
+from drivers.can import protocol as p
+from drivers.can.config import JointConfig
+
+log = logging.getLogger(__name__)
+
+MIN_COMMAND_INTERVAL = 0.080  # s between POSITION_MOVEs to one joint before the host warns (as YARP does)
+
+
+class MotionControlError(RuntimeError):
+    """A motor-control failure; `joint` is the joint's name (None when it concerns the whole part)."""
+
+    def __init__(self, part: str, joint: str | None, reason: str):
+        self.part, self.joint, self.reason = part, joint, reason
+        super().__init__(f"{part}/{joint or '*'}: {reason}")
+
+
+class ReplyTimeout(MotionControlError):
+    """A board did not answer a query within `reply_timeout`."""
+
+
+class StaleEncoders(MotionControlError):
+    """No POSITION broadcast for a joint within `stale_after` wall seconds."""
+
+
+class JointFault(MotionControlError):
+    """A board reported hardware-fault bits for a joint."""
+
+    def __init__(self, part: str, joint: str, faults: int):
+        self.faults = p.Fault(faults)
+        names = "|".join(f.name for f in p.Fault if f & faults) or f"{faults:#x}"
+        super().__init__(part, joint, f"hardware fault {names}")
+
+
+class MotionTimeout(MotionControlError):
+    """wait_motion_done() ran out of time."""
+
+
+class CommandRateWarning(RuntimeWarning):
+    """POSITION_MOVE commands to one joint closer together than 80 ms."""
+
+
+@dataclass(frozen=True)
+class JointStatus:
+    faults: p.Fault
+    mode: int  # protocol.ControlMode value
+
+
+@dataclass(frozen=True)
+class BoardStatus:
+    """One board's state as GET_ERROR_STATUS reports it, for the joints of this part."""
+
+    address: int
+    joints: dict[str, JointStatus]
+    can_status: p.CanStatus
+    board_status: int
+    tx_errors: int
+    rx_errors: int
+
+
+Joints = Iterable[int | str] | None
+
+
+class MotionControl:
+    def __init__(
+        self,
+        part: str,
+        joints: Sequence[JointConfig],
+        bus: can.BusABC,
+        clock: Callable[[], float] = time.monotonic,
+        reply_timeout: float = 0.5,
+        stale_after: float = 0.25,
+    ):
+        if not joints:
+            raise ValueError(f"part {part} has no joints")
+        self.part = part
+        self.joints = list(joints)
+        self.bus = bus
+        self.clock = clock
+        self.reply_timeout = reply_timeout
+        self.stale_after = stale_after
+        self._index = {(j.board, j.channel): i for i, j in enumerate(self.joints)}
+        if len(self._index) != len(self.joints):
+            raise ValueError(f"part {part}: two joints on one board channel")
+        self._names = {j.name: i for i, j in enumerate(self.joints)}
+        self.boards = sorted({j.board for j in self.joints})
+        n = len(self.joints)
+        self._tpd = np.array([j.ticks_per_deg for j in self.joints])
+        self._min = np.array([j.min for j in self.joints])
+        self._max = np.array([j.max for j in self.joints])
+        self.ref_speeds = np.array([j.ref_speed for j in self.joints])
+        self._pos = np.full(n, np.nan)
+        self._stamp = np.full(n, np.nan)
+        self._rx_wall = np.full(n, np.nan)
+        self._speed = np.full(n, np.nan)
+        self._faults = np.zeros(n, dtype=int)
+        self._last_move = np.full(n, -np.inf)
+        self._status: dict[int, p.Status] = {}
+        self._replies: dict[tuple[int, int], tuple[int, p.Polling]] = {}
+        self._found: dict[int, p.BoardInfo] = {}
+        self.rx_errors: Counter[str] = Counter()  # malformed frames the host received, by kind
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._opened_wall = 0.0
+
+    # ------------------------------------------------------------ life cycle
+
+    def open(self) -> MotionControl:
+        """Start receiving and send every joint's configured limits to its board."""
+        if self._thread is not None:
+            return self
+        self._stop.clear()
+        self._opened_wall = time.monotonic()
+        self._thread = threading.Thread(target=self._receive, name=f"MotionControl-{self.part}", daemon=True)
+        self._thread.start()
+        for i, j in enumerate(self.joints):
+            a, b = j.min * j.ticks_per_deg, j.max * j.ticks_per_deg
+            # Round inwards so the board's limits never exceed the configured ones.
+            self._send(i, p.Cmd.SET_MIN_POSITION, ticks=math.ceil(min(a, b)))
+            self._send(i, p.Cmd.SET_MAX_POSITION, ticks=math.floor(max(a, b)))
+        return self
+
+    def close(self) -> None:
+        if self._thread is None:
+            return
+        self._stop.set()
+        self._thread.join(5.0)
+        self._thread = None
+
+    def __enter__(self) -> MotionControl:
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------ receiving
+
+    def _receive(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self.bus.recv(0.05)
+            except (can.CanError, ValueError, OSError) as e:  # the bus was shut down under us
+                if not self._stop.is_set():
+                    log.error("%s: receiver stopped: %s", self.part, e)
+                return
+            if msg is not None:
+                self._on_message(msg)
+
+    def _on_message(self, msg: can.Message) -> None:
+        if msg.is_extended_id or msg.is_error_frame or msg.arbitration_id > 0x7FF:
+            return
+        cls, src, low = p.parse_id(msg.arbitration_id)
+        try:
+            if cls == p.MsgClass.PERIODIC_MC:
+                if low == p.Periodic.POSITION:
+                    self._on_position(*p.decode_position(msg))
+                elif low == p.Periodic.STATUS:
+                    self._on_status(*p.decode_status(msg))
+            elif cls == p.MsgClass.POLLING_MC and low == p.HOST:
+                rep = p.decode_reply(msg)
+                key = (rep.src, msg.data[0])
+                with self._cond:
+                    self._replies[key] = (self._replies.get(key, (0, None))[0] + 1, rep)
+                    self._cond.notify_all()
+            elif cls == p.MsgClass.BOOTLOADER and low == p.HOST:
+                info = p.decode_discovery_reply(msg)
+                with self._cond:
+                    self._found[info.address] = info
+                    self._cond.notify_all()
+        except p.ProtocolError as e:
+            self.rx_errors[e.kind] += 1
+
+    def _on_position(self, board: int, ticks0: int, ticks1: int) -> None:
+        stamp, wall = self.clock(), time.monotonic()
+        with self._cond:
+            for ch, ticks in ((0, ticks0), (1, ticks1)):
+                i = self._index.get((board, ch))
+                if i is None:
+                    continue
+                deg = ticks / self._tpd[i]
+                dt = stamp - self._stamp[i]
+                if dt > 0:  # NaN (first frame) and equal stamps keep the last estimate
+                    self._speed[i] = (deg - self._pos[i]) / dt
+                self._pos[i], self._stamp[i], self._rx_wall[i] = deg, stamp, wall
+            self._cond.notify_all()
+
+    def _on_status(self, board: int, status: p.Status) -> None:
+        with self._cond:
+            self._status[board] = status
+            for ch in (0, 1):
+                i = self._index.get((board, ch))
+                if i is not None:
+                    self._faults[i] = status.faults(ch)
+
+    # ------------------------------------------------------------ frames out and queries
+
+    def _indices(self, joints: Joints) -> list[int]:
+        if joints is None:
+            return list(range(len(self.joints)))
+        out = []
+        for j in joints:
+            if isinstance(j, str):
+                if j not in self._names:
+                    raise KeyError(f"{self.part} has no joint {j!r}")
+                out.append(self._names[j])
+            else:
+                if not 0 <= int(j) < len(self.joints):
+                    raise IndexError(f"{self.part} has no joint {j}")
+                out.append(int(j))
+        return out
+
+    def _send_frame(self, joint: str | None, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg)
+        except can.CanError as e:
+            raise MotionControlError(self.part, joint, f"send failed: {e}") from e
+
+    def _send(self, i: int, cmd: p.Cmd, **values: int) -> None:
+        j = self.joints[i]
+        self._send_frame(j.name, p.encode_request(j.board, cmd, j.channel, **values))
+
+    def _query(self, idx: list[int], cmd: p.Cmd) -> list[dict[str, int]]:
+        """Send one query per joint, then wait for all replies (pipelined: one round trip in all)."""
+        keys = [(self.joints[i].board, (self.joints[i].channel << 7) | cmd) for i in idx]
+        with self._cond:
+            seen = [self._replies.get(k, (0, None))[0] for k in keys]
+        for i in idx:
+            self._send(i, cmd)
+        deadline = time.monotonic() + self.reply_timeout
+        out = []
+        with self._cond:
+            for i, key, seq0 in zip(idx, keys, seen, strict=True):
+                while self._replies.get(key, (0, None))[0] <= seq0:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        j = self.joints[i]
+                        raise ReplyTimeout(
+                            self.part,
+                            j.name,
+                            f"no {cmd.name} reply from board {j.board} channel {j.channel} "
+                            f"within {self.reply_timeout} s",
+                        )
+                    self._cond.wait(left)
+                out.append(self._replies[key][1].values)
+        return out
+
+    def _check_faults(self, idx: list[int]) -> None:
+        with self._cond:
+            faulted = [(i, int(self._faults[i])) for i in idx if self._faults[i]]
+        if faulted:
+            i, bits = faulted[0]
+            raise JointFault(self.part, self.joints[i].name, bits)
+
+    # ------------------------------------------------------------ the API
+
+    def discover(self, timeout: float = 0.5) -> dict[int, p.BoardInfo]:
+        """Boards that answer bootloader discovery; returns early once every board of this part answered."""
+        with self._cond:
+            self._found.clear()
+        self._send_frame(None, p.encode_discovery())
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while not set(self.boards) <= set(self._found):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._cond.wait(left)
+            return dict(sorted(self._found.items()))
+
+    def set_control_mode(self, mode: p.ControlMode | str, joints: Joints = None) -> None:
+        """Set and confirm a control mode ('idle', 'position', 'velocity', 'force_idle' clears faults)."""
+        mode = p.ControlMode[mode.upper()] if isinstance(mode, str) else p.ControlMode(mode)
+        idx = self._indices(joints)
+        for i in idx:
+            self._send(i, p.Cmd.SET_CONTROL_MODE, mode=mode)
+        want = p.ControlMode.IDLE if mode == p.ControlMode.FORCE_IDLE else mode
+        for i, got in zip(idx, self._query(idx, p.Cmd.GET_CONTROL_MODE), strict=True):
+            name = self.joints[i].name
+            if got["mode"] == p.ControlMode.HW_FAULT:
+                with self._cond:
+                    bits = int(self._faults[i])
+                raise (
+                    JointFault(self.part, name, bits)
+                    if bits
+                    else MotionControlError(self.part, name, f"{mode.name} refused: board is in hardware-fault mode")
+                )
+            if got["mode"] != want:
+                raise MotionControlError(self.part, name, f"{mode.name} refused: board reports mode {got['mode']:#x}")
+        if mode == p.ControlMode.FORCE_IDLE:
+            # The board cleared the faults; any STATUS saying otherwise came before our confirmation.
+            with self._cond:
+                for i in idx:
+                    self._faults[i] = 0
+
+    def control_modes(self, joints: Joints = None) -> list[p.ControlMode | int]:
+        out = []
+        for r in self._query(self._indices(joints), p.Cmd.GET_CONTROL_MODE):
+            try:
+                out.append(p.ControlMode(r["mode"]))
+            except ValueError:
+                out.append(r["mode"])
+        return out
+
+    def set_ref_speeds(self, speeds: Sequence[float], joints: Joints = None) -> None:
+        """Average speed of later moves, deg/s (positive)."""
+        idx = self._indices(joints)
+        speeds = np.asarray(speeds, dtype=float)
+        if speeds.shape != (len(idx),) or not np.all(speeds > 0):
+            raise ValueError(f"{self.part}: {len(idx)} positive speeds, got {speeds}")
+        self.ref_speeds[idx] = speeds
+
+    def position_move(self, targets: Sequence[float], joints: Joints = None) -> np.ndarray:
+        """Move to `targets` (deg), clamped to the limits; returns the clamped targets sent."""
+        idx = self._indices(joints)
+        targets = np.asarray(targets, dtype=float)
+        if targets.shape != (len(idx),) or not np.all(np.isfinite(targets)):
+            raise ValueError(f"{self.part}: {len(idx)} finite targets, got {targets}")
+        self._check_faults(idx)
+        clamped = np.clip(targets, self._min[idx], self._max[idx])
+        now = self.clock()
+        since = now - self._last_move[idx]
+        fast = [self.joints[i].name for i, dt in zip(idx, since, strict=True) if dt < MIN_COMMAND_INTERVAL]
+        if fast:
+            warnings.warn(
+                f"{self.part}: POSITION_MOVE to {', '.join(fast)} {min(since) * 1000:.0f} ms after the previous one "
+                f"(boards expect at least {MIN_COMMAND_INTERVAL * 1000:.0f} ms)",
+                CommandRateWarning,
+                stacklevel=2,
+            )
+        self._last_move[idx] = now
+        for i, deg in zip(idx, clamped, strict=True):
+            j = self.joints[i]
+            speed = min(max(1, round(abs(self.ref_speeds[i] * j.ticks_per_deg) / 10)), 2**15 - 1)
+            self._send(i, p.Cmd.POSITION_MOVE, target=round(deg * j.ticks_per_deg), speed=speed)
+        return clamped
+
+    def relative_move(self, deltas: Sequence[float], joints: Joints = None) -> np.ndarray:
+        """Move by `deltas` (deg) from the current encoder positions; returns the targets sent."""
+        idx = self._indices(joints)
+        return self.position_move(self.encoders()[0][idx] + np.asarray(deltas, dtype=float), idx)
+
+    def motion_done(self, joints: Joints = None) -> bool:
+        """True when every joint's board reports its trajectory finished (MOTION_DONE)."""
+        return not self._not_done(self._indices(joints))
+
+    def _not_done(self, idx: list[int]) -> list[int]:
+        self._check_faults(idx)
+        replies = self._query(idx, p.Cmd.MOTION_DONE)
+        self._check_faults(idx)
+        return [i for i, r in zip(idx, replies, strict=True) if not r["done"]]
+
+    def wait_motion_done(self, timeout: float = 10.0, poll: float = 0.005, joints: Joints = None) -> float:
+        """Poll MOTION_DONE until all joints are done; returns `clock()` at that moment."""
+        idx = self._indices(joints)
+        deadline = time.monotonic() + timeout
+        while True:
+            pending = self._not_done(idx)
+            if not pending:
+                return self.clock()
+            if time.monotonic() > deadline:
+                raise MotionTimeout(self.part, self.joints[pending[0]].name, f"motion not done after {timeout} s")
+            time.sleep(poll)
+
+    def stop(self, joints: Joints = None) -> None:
+        """Halt the joints where their trajectories are now."""
+        for i in self._indices(joints):
+            self._send(i, p.Cmd.STOP_TRAJECTORY)
+
+    def _fresh(self, idx: list[int]) -> None:
+        """Raise StaleEncoders unless every joint had a POSITION within stale_after wall seconds."""
+        with self._cond:
+            # Right after open() the first broadcast may still be on its way.
+            deadline = self._opened_wall + self.stale_after
+            while np.isnan(self._rx_wall[idx]).any() and time.monotonic() < deadline:
+                self._cond.wait(deadline - time.monotonic())
+            now = time.monotonic()
+            for i in idx:
+                age = now - self._rx_wall[i]
+                if not age <= self.stale_after:  # NaN (never received) fails too
+                    j = self.joints[i]
+                    since = "since open" if math.isnan(age) else f"for {age:.3f} s"
+                    raise StaleEncoders(
+                        self.part,
+                        j.name,
+                        f"no POSITION broadcast from board {j.board} {since} (stale after {self.stale_after} s)",
+                    )
+
+    def encoders(self, joints: Joints = None) -> tuple[np.ndarray, np.ndarray]:
+        """(positions deg, reception stamps in clock()) from the latest POSITION broadcasts."""
+        idx = self._indices(joints)
+        self._fresh(idx)
+        with self._cond:
+            return self._pos[idx].copy(), self._stamp[idx].copy()
+
+    def encoder_speeds(self, joints: Joints = None) -> np.ndarray:
+        """deg per clock() second between the last two broadcasts (noisy: reception-time stamps)."""
+        idx = self._indices(joints)
+        self._fresh(idx)
+        with self._cond:
+            return self._speed[idx].copy()
+
+    def read_encoders(self, joints: Joints = None) -> np.ndarray:
+        """Positions (deg) queried with GET_ENCODER_POSITION instead of taken from the broadcasts."""
+        idx = self._indices(joints)
+        return np.array([r["ticks"] for r in self._query(idx, p.Cmd.GET_ENCODER_POSITION)]) / self._tpd[idx]
+
+    def set_broadcast_policy(self, types: Iterable[p.Periodic]) -> None:
+        """Which periodic messages every board of this part sends (SET_BCAST_POLICY)."""
+        mask = 0
+        for t in types:
+            mask |= p.policy_bit(p.Periodic(t))
+        for b in self.boards:
+            i = next(i for i, j in enumerate(self.joints) if j.board == b)
+            self._send(i, p.Cmd.SET_BCAST_POLICY, mask=mask)
+
+    def faults(self) -> dict[str, p.Fault]:
+        """Fault bits per joint as the latest STATUS broadcasts say (no query)."""
+        with self._cond:
+            return {j.name: p.Fault(int(self._faults[i])) for i, j in enumerate(self.joints)}
+
+    def status(self) -> dict[int, BoardStatus]:
+        """Every board's state, queried now with GET_ERROR_STATUS."""
+        idx = self._indices(None)
+        replies = self._query(idx, p.Cmd.GET_ERROR_STATUS)
+        out: dict[int, BoardStatus] = {}
+        for i, r in zip(idx, replies, strict=True):
+            j = self.joints[i]
+            prev = out.get(j.board)
+            joints = dict(prev.joints) if prev else {}
+            joints[j.name] = JointStatus(p.Fault(r["faults"]), r["mode"])
+            out[j.board] = BoardStatus(
+                j.board, joints, p.CanStatus(r["can_status"]), r["board_status"], r["tx_errors"], r["rx_errors"]
+            )
+        return dict(sorted(out.items()))
