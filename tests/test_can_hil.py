@@ -1,17 +1,35 @@
 """The HIL contract over python-can's `virtual` bus (cards in a CardRack thread), plus host-driver details."""
 
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
 import uuid
 from dataclasses import dataclass
+from pathlib import Path
 
 import can
 import numpy as np
 import pytest
+import yaml
 from can_contract import CONTRACT_JOINTS, WAIT, MotionControlContract, fresh_encoders
 
 from drivers.can import protocol as p
 from drivers.can.card import CardRack, cards_for
+from drivers.can.card_server import FollowerJoint, backend_factory, serve
 from drivers.can.config import JointConfig
-from drivers.can.motion_control import CommandRateWarning, MotionControl, MotionControlError, MotionTimeout
+from drivers.can.motion_control import (
+    CommandRateWarning,
+    JointFault,
+    MotionControl,
+    MotionControlError,
+    MotionTimeout,
+)
+from drivers.config import to_dict
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @dataclass
@@ -116,3 +134,92 @@ def test_host_counts_malformed_frames_and_keeps_going(virtual_rig):
         assert mc.control_modes() == [p.ControlMode.IDLE] * 3
         assert mc.rx_errors["bad_length"] >= 1 and mc.rx_errors["unknown_command"] == 1
         assert np.isfinite(fresh_encoders(mc, after=mc.clock())).all()
+
+
+# ---------------------------------------------------------------- the standalone card server
+
+
+def write_robot(tmp_path, channel):
+    joints = [to_dict(j) for j in CONTRACT_JOINTS]
+    robot = {
+        "name": "testbot",
+        "can": {"bus": {"interface": "virtual", "channel": channel}, "parts": {"arm": {"joints": joints}}},
+    }
+    path = tmp_path / "robot.yaml"
+    path.write_text(yaml.safe_dump(robot))
+    return path
+
+
+def test_card_server_serves_follower_cards_and_takes_fault_commands():
+    channel = f"srv-{uuid.uuid4().hex}"
+    cards = cards_for(CONTRACT_JOINTS, backend_factory("follower", tau=0.02))
+    stop, ready = threading.Event(), threading.Event()
+    r, w = os.pipe()
+    commands, writer = os.fdopen(r), os.fdopen(w, "w")
+    kwargs = {"interface": "virtual", "channel": channel}
+    server = threading.Thread(target=serve, args=(kwargs, cards, stop, commands, ready.set), daemon=True)
+    host_bus = can.Bus(**kwargs)
+    try:
+        server.start()
+        assert ready.wait(WAIT)
+        with MotionControl("arm", CONTRACT_JOINTS, host_bus, reply_timeout=2.0) as mc:
+            mc.set_control_mode("position")
+            mc.position_move([20.0, -20.0, 40.0])
+            done_at = mc.wait_motion_done(timeout=WAIT)
+            # the follower lags the trajectory's end by a few tau, then settles
+            time.sleep(0.2)
+            assert fresh_encoders(mc, after=done_at) == pytest.approx([20.0, -20.0, 40.0], abs=0.1)
+            writer.write("bogus\nfault 2 1 0x20\n")
+            writer.flush()
+            deadline = time.monotonic() + WAIT
+            while not mc.faults()["j2"]:
+                assert time.monotonic() < deadline
+                time.sleep(0.005)
+            with pytest.raises(JointFault, match="arm/j2: hardware fault ABSOLUTE_ENCODER"):
+                mc.position_move([0.0, 0.0, 0.0])
+    finally:
+        stop.set()
+        server.join(WAIT)
+        writer.close()
+        host_bus.shutdown()
+    assert not server.is_alive()
+
+
+def test_follower_joint_lags_and_stays_between_start_and_set_point():
+    j = FollowerJoint(0.0, tau=0.01)
+    trace = []
+    for _ in range(10):  # 10 ticks = one time constant
+        j.set_desired_position(10.0)
+        trace.append(j.read_position())
+    assert trace[-1] == pytest.approx(10.0 * (1 - np.exp(-1)))
+    assert all(0 < a < b < 10 for a, b in zip(trace, trace[1:], strict=False))
+
+
+def test_card_server_process_prints_ready_and_exits_on_sigterm(tmp_path):
+    robot = write_robot(tmp_path, "unused")
+    cmd = [
+        sys.executable,
+        "-m",
+        "drivers.can.card_server",
+        str(robot),
+        "--set",
+        f"can.bus.channel=srv-{uuid.uuid4().hex}",
+    ]
+    proc = subprocess.Popen(
+        cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT
+    )
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(WAIT) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate(timeout=WAIT)
+
+
+def test_card_server_rejects_an_unknown_part(tmp_path):
+    cmd = [sys.executable, "-m", "drivers.can.card_server", str(write_robot(tmp_path, "x")), "--part", "nope"]
+    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert out.returncode == 2
+    assert "nope" in out.stderr and "arm" in out.stderr
