@@ -223,3 +223,23 @@ def test_card_server_rejects_an_unknown_part(tmp_path):
     out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert out.returncode == 2
     assert "nope" in out.stderr and "arm" in out.stderr
+
+
+def test_several_parts_share_one_host_bus(virtual_rig):
+    """One bus node per process: every part's driver sees every frame (one shared receiver)."""
+    arm, head = CONTRACT_JOINTS[:2], CONTRACT_JOINTS[2:]
+    with (
+        MotionControl("arm", arm, virtual_rig.bus, reply_timeout=2.0) as mc_arm,
+        MotionControl("head", head, virtual_rig.bus, reply_timeout=2.0) as mc_head,
+    ):
+        for _ in range(20):  # replies and broadcasts reach both, every time
+            assert mc_arm.control_modes() == [p.ControlMode.IDLE] * 2
+            assert mc_head.control_modes() == [p.ControlMode.IDLE]
+        mc_head.set_control_mode("position")
+        mc_head.position_move([30.0])
+        done_at = mc_head.wait_motion_done(timeout=WAIT)
+        assert fresh_encoders(mc_head, after=done_at) == pytest.approx([30.0], abs=0.02)
+        assert np.isfinite(fresh_encoders(mc_arm, after=done_at)).all()
+    # both closed: the shared receiver is gone, a new driver starts a new one
+    with MotionControl("arm", arm, virtual_rig.bus, reply_timeout=2.0) as mc:
+        assert mc.control_modes() == [p.ControlMode.IDLE] * 2

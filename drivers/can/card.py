@@ -48,6 +48,8 @@ FIRMWARE = (1, 0, 0)  # major, minor, build reported by this emulation
 _EPS = 1e-9
 _INT32 = (-(2**31), 2**31 - 1)
 _INT16 = (-(2**15), 2**15 - 1)
+_POSITION_BIT = p.policy_bit(p.Periodic.POSITION)
+_STATUS_BIT = p.policy_bit(p.Periodic.STATUS)
 _SETTABLE_MODES = frozenset({p.ControlMode.IDLE, p.ControlMode.POSITION, p.ControlMode.VELOCITY})
 
 
@@ -348,12 +350,12 @@ class MotorCard:
                 if ax.sample is not None and now > ax.sample[0]:
                     ax.meas_speed = (exact - ax.sample[1]) / (now - ax.sample[0])
                 ax.sample = (now, exact)
-            if self.policy & p.policy_bit(p.Periodic.POSITION):
+            if self.policy & _POSITION_BIT:
                 out.append(p.encode_position(self.address, ticks[0], ticks[1]))
             self._next_position += POSITION_PERIOD
             if self._next_position <= now:  # fell behind (a paused clock): restart the grid
                 self._next_position = now + POSITION_PERIOD
-        if self.policy & p.policy_bit(p.Periodic.STATUS) and (self._status_dirty or now >= self._next_status):
+        if self.policy & _STATUS_BIT and (self._status_dirty or now >= self._next_status):
             out.append(p.encode_status(self.address, self.status()))
             self._status_dirty = False
             self._next_status = now + STATUS_PERIOD

@@ -10,8 +10,9 @@ IEncoders / IControlMode on a `CanBusMotionControl` device:
         mc.wait_motion_done(timeout=5.0)
         deg, stamps = mc.encoders()
 
-A receiver thread keeps the latest POSITION broadcast of every joint (stamped with
-`clock()` on reception), the latest STATUS of every board, and the replies to queries.
+A receiver thread (one per bus, shared by the parts on it) keeps the latest POSITION
+broadcast of every joint (stamped with `clock()` on reception), the latest STATUS of every
+board, and the replies to queries.
 Timeouts (`reply_timeout`, `stale_after`, `wait_motion_done(timeout)`) are wall seconds;
 stamps and the 80 ms command-rate warning use `clock`, which may be robot time.
 Every error is a `MotionControlError` naming the part, the joint and the reason.
@@ -94,6 +95,58 @@ class BoardStatus:
 Joints = Iterable[int | str] | None
 
 
+class _BusReader:
+    """One receiving thread per bus, shared by every MotionControl on it: each frame goes to all.
+
+    Several parts of one robot share one bus node (one per process, as on a real CAN segment);
+    two threads calling `recv` on one bus would each get only some of the frames.
+    """
+
+    _lock = threading.Lock()
+    _readers: dict[int, _BusReader] = {}
+
+    def __init__(self, bus: can.BusABC):
+        self.bus = bus
+        self.listeners: list[Callable[[can.Message], None]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="MotionControl-rx", daemon=True)
+
+    @classmethod
+    def attach(cls, bus: can.BusABC, listener: Callable[[can.Message], None]) -> _BusReader:
+        with cls._lock:
+            reader = cls._readers.get(id(bus))
+            if reader is None or not reader._thread.is_alive():  # none yet, or its bus failed
+                reader = cls._readers[id(bus)] = _BusReader(bus)
+                reader._thread.start()
+            reader.listeners = [*reader.listeners, listener]  # copy on write: the thread iterates unlocked
+            return reader
+
+    def detach(self, listener: Callable[[can.Message], None]) -> None:
+        with self._lock:
+            self.listeners = [x for x in self.listeners if x != listener]
+            if self.listeners:
+                return
+            del self._readers[id(self.bus)]
+            self._stop.set()
+        if threading.current_thread() is not self._thread:
+            self._thread.join(5.0)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self.bus.recv(0.05)
+            except (can.CanError, ValueError, OSError) as e:  # the bus was shut down under us
+                if not self._stop.is_set():
+                    log.error("CAN receiver stopped: %s", e)
+                return
+            if msg is not None:
+                for listener in self.listeners:
+                    try:
+                        listener(msg)
+                    except Exception:  # one part's bug must not deafen the others
+                        log.exception("CAN listener failed on %s", msg)
+
+
 class MotionControl:
     def __init__(
         self,
@@ -133,33 +186,33 @@ class MotionControl:
         self._found: dict[int, p.BoardInfo] = {}
         self.rx_errors: Counter[str] = Counter()  # malformed frames the host received, by kind
         self._cond = threading.Condition()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._reader: _BusReader | None = None
         self._opened_wall = 0.0
 
     # ------------------------------------------------------------ life cycle
 
     def open(self) -> MotionControl:
         """Start receiving and send every joint's configured limits to its board."""
-        if self._thread is not None:
+        if self._reader is not None:
             return self
-        self._stop.clear()
         self._opened_wall = time.monotonic()
-        self._thread = threading.Thread(target=self._receive, name=f"MotionControl-{self.part}", daemon=True)
-        self._thread.start()
-        for i, j in enumerate(self.joints):
-            a, b = j.min * j.ticks_per_deg, j.max * j.ticks_per_deg
-            # Round inwards so the board's limits never exceed the configured ones.
-            self._send(i, p.Cmd.SET_MIN_POSITION, ticks=math.ceil(min(a, b)))
-            self._send(i, p.Cmd.SET_MAX_POSITION, ticks=math.floor(max(a, b)))
+        self._reader = _BusReader.attach(self.bus, self._on_message)
+        try:
+            for i, j in enumerate(self.joints):
+                a, b = j.min * j.ticks_per_deg, j.max * j.ticks_per_deg
+                # Round inwards so the board's limits never exceed the configured ones.
+                self._send(i, p.Cmd.SET_MIN_POSITION, ticks=math.ceil(min(a, b)))
+                self._send(i, p.Cmd.SET_MAX_POSITION, ticks=math.floor(max(a, b)))
+        except MotionControlError:
+            self.close()
+            raise
         return self
 
     def close(self) -> None:
-        if self._thread is None:
+        if self._reader is None:
             return
-        self._stop.set()
-        self._thread.join(5.0)
-        self._thread = None
+        self._reader.detach(self._on_message)
+        self._reader = None
 
     def __enter__(self) -> MotionControl:
         return self.open()
@@ -168,17 +221,6 @@ class MotionControl:
         self.close()
 
     # ------------------------------------------------------------ receiving
-
-    def _receive(self) -> None:
-        while not self._stop.is_set():
-            try:
-                msg = self.bus.recv(0.05)
-            except (can.CanError, ValueError, OSError) as e:  # the bus was shut down under us
-                if not self._stop.is_set():
-                    log.error("%s: receiver stopped: %s", self.part, e)
-                return
-            if msg is not None:
-                self._on_message(msg)
 
     def _on_message(self, msg: can.Message) -> None:
         if msg.is_extended_id or msg.is_error_frame or msg.arbitration_id > 0x7FF:
