@@ -20,6 +20,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import yaml  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 
 def _load(run: Path) -> tuple[dict, list[dict], dict]:
@@ -49,7 +50,9 @@ def _maps(columns: list[tuple[str, dict, str, dict]], path: Path) -> Path | None
         return None
     last = min(int(c[1][-1]) for c in cols)
     epochs = figure_epochs(last)
-    fig, axes = plt.subplots(len(epochs), len(cols), figsize=(1.9 * len(cols) + 0.6, 1.5 * len(epochs) + 0.6))
+    fig, axes = plt.subplots(
+        len(epochs), len(cols), figsize=(1.8 * len(cols) + 1.0, 1.4 * len(epochs) + 0.4), layout="constrained"
+    )
     axes = np.atleast_2d(axes).reshape(len(epochs), len(cols))
     for j, (title, eps, maps, extent) in enumerate(cols):
         for i, e in enumerate(epochs):
@@ -77,6 +80,7 @@ def _s_space(series: list[tuple[str, list[dict], str]], path: Path) -> Path:
         ax.bar(eps + (i - (len(series) - 1) / 2) * width, counts, width, label=label)
     ax.set_xlabel("epoch")
     ax.set_ylabel("S-space steps")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     if len(series) > 1:
         ax.legend(fontsize=8)
     fig.tight_layout()
@@ -102,6 +106,7 @@ def _confidence(series: list[tuple[str, list[dict], str]], path: Path) -> Path:
     axes[1].set_ylabel("share of cells")
     for ax in axes:
         ax.set_xlabel("epoch")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_ylim(0, 1)
         ax.legend(fontsize=6)
     fig.tight_layout()

@@ -1,0 +1,165 @@
+"""The epoch loop end to end on the planar arm: run folder, evaluators, replay, resume after SIGKILL."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from confsm.config import ExperimentConfig, load_experiment
+from confsm.experiment import make_learners, run_experiment
+from confsm.planar import make_planar_envs
+from confsm.store import SampleStore, checkpoint_path, load_checkpoint
+from drivers import config as _config
+from tests.test_store import same
+
+ROOT = Path(__file__).resolve().parents[1]
+PLANAR = ROOT / "configs/experiments/planar_active.yaml"
+
+
+def two_task_config(**top):
+    data = yaml.safe_load(PLANAR.read_text())
+    data["tasks"]["fast"] = {
+        **data["tasks"]["reach"],
+        "interval": 0.2,
+        "steps_per_epoch": 12,
+        "exploration": {"mode": "passive"},
+    }
+    data.update(top)
+    return _config.from_dict(ExperimentConfig, data, source=str(PLANAR))
+
+
+def test_run_writes_store_metrics_checkpoints_and_figures(tmp_path):
+    cfg = two_task_config(epochs=3, steps_per_epoch=8, iterations=100)
+    calls = []
+
+    def evaluator(learner, env, epoch):
+        calls.append((learner.name, epoch))
+        env.move_to(np.array([-20.0, 30.0]))  # the run must put the arm back
+        return {"probe": float(epoch), "name": learner.name}
+
+    envs = make_planar_envs(cfg)
+    metrics = run_experiment(cfg, envs, tmp_path / "run", progress=False, evaluators=[evaluator])
+    run = tmp_path / "run"
+    lines = [json.loads(t) for t in (run / "metrics.jsonl").read_text().splitlines()]
+    assert lines == metrics and [m["epoch"] for m in lines] == [0, 1, 2, 3]
+    assert sorted(calls) == sorted((n, e) for n in ("reach", "fast") for e in range(4))
+    first = lines[0]["tasks"]["reach"]
+    assert first["samples"] == 0 and first["control_confidence"] == 0.0 and first["probe"] == 0.0
+    last = lines[-1]["tasks"]
+    assert last["reach"]["samples"] == 24 and last["fast"]["samples"] == 36
+    assert last["fast"]["s_space_steps"] == 0  # passive
+    assert last["reach"]["us_per_iteration"] > 0 and last["reach"]["loss_psi"] is not None
+    with SampleStore(run / "samples.sqlite") as st:
+        assert st.count("reach") == 24 and st.count("fast") == 36
+        rows = st.records("fast")
+    times = [r.time for r in rows if r.epoch == 1]
+    np.testing.assert_allclose(np.diff(times), 0.2)  # the fast task paces at its own interval
+    for e in range(4):
+        assert load_checkpoint(checkpoint_path(run / "checkpoints", e))["epoch"] == e
+    with np.load(run / "confidence.npz") as z:
+        assert z["reach.control"].shape == (4, 8, 8) and list(z["fast.epochs"]) == [0, 1, 2, 3]
+    for f in ("fig5_confidence_maps_reach.png", "fig5_s_space_fast.png", "confidence_reach.png"):
+        assert (run / f).stat().st_size > 1000
+    saved = _config.from_dict(ExperimentConfig, yaml.safe_load((run / "config.yaml").read_text()))
+    assert _config.to_dict(saved) == _config.to_dict(cfg)
+    # exploration goes on from where the evaluator found the arm, not from its probe pose
+    assert not np.allclose(envs["reach"].joint_positions(), [-20.0, 30.0])
+    with pytest.raises(FileExistsError):
+        run_experiment(cfg, make_planar_envs(cfg), run, progress=False)
+
+
+def test_replaying_stored_steps_gives_back_the_confidence_exactly(tmp_path):
+    cfg = load_experiment(PLANAR, ["epochs=2", "steps_per_epoch=15", "iterations=300"])
+    run_experiment(cfg, make_planar_envs(cfg), tmp_path, progress=False)
+    after1 = load_checkpoint(checkpoint_path(tmp_path / "checkpoints", 1))
+    after2 = load_checkpoint(checkpoint_path(tmp_path / "checkpoints", 2))
+    learner = make_learners(cfg)["reach"]
+    learner.load_state_dict(after1["tasks"]["reach"])
+    with SampleStore(tmp_path / "samples.sqlite") as st:
+        rows = st.records("reach", min_epoch=2)
+    assert len(rows) == 15
+    for rec in rows:
+        stored = (rec.c_control, rec.c_prediction)
+        learner.apply(rec)
+        assert (rec.c_control, rec.c_prediction) == stored
+    np.testing.assert_array_equal(learner.control.values, after2["tasks"]["reach"]["control"].numpy())
+    np.testing.assert_array_equal(learner.prediction.values, after2["tasks"]["reach"]["prediction"].numpy())
+    assert learner.control_global.value == after2["tasks"]["reach"]["control_global"]
+
+
+CHILD = """
+import sys, time
+sys.path.insert(0, {root!r})
+from confsm.config import load_experiment
+from confsm.experiment import run_experiment
+from confsm.planar import PlanarArm, make_planar_envs
+
+class SlowArm(PlanarArm):
+    def step(self, u):
+        time.sleep(0.03)  # a robot taking its time, so the kill lands inside an epoch
+        return super().step(u)
+
+cfg = load_experiment({cfg!r}, {overrides!r})
+envs = {{n: SlowArm(e.cfg, seed=1, interval=1.0) for n, e in make_planar_envs(cfg).items()}}
+run_experiment(cfg, envs, {out!r}, progress=False)
+"""
+
+
+def stored_steps(db: Path, epoch: int) -> int:
+    import sqlite3
+
+    if not db.exists():
+        return 0
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=10)
+    try:
+        return con.execute("SELECT COUNT(*) FROM samples WHERE epoch = ?", (epoch,)).fetchone()[0]
+    except sqlite3.OperationalError:  # the table is not created yet
+        return 0
+    finally:
+        con.close()
+
+
+@pytest.mark.slow
+def test_resume_after_sigkill_mid_epoch_keeps_every_sample(tmp_path):
+    overrides = ["epochs=3", "steps_per_epoch=20", "iterations=200"]
+    out = tmp_path / "run"
+    code = CHILD.format(root=str(ROOT), cfg=str(PLANAR), overrides=overrides, out=str(out))
+    child = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while stored_steps(out / "samples.sqlite", 2) < 5:
+            assert child.poll() is None, child.stderr.read()
+            assert time.monotonic() < deadline, "the child took no steps of epoch 2 in time"
+            time.sleep(0.005)
+        os.kill(child.pid, signal.SIGKILL)
+        child.wait(timeout=30)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+        child.stderr.close()
+    with SampleStore(out / "samples.sqlite") as st:
+        before = st.records()
+    killed_at = sum(r.epoch == 2 for r in before)
+    assert 5 <= killed_at < 20  # mid-epoch
+    cfg = load_experiment(PLANAR, overrides)
+    metrics = run_experiment(cfg, make_planar_envs(cfg), out, resume=True, progress=False)
+    assert [m["epoch"] for m in metrics] == [0, 1, 2, 3]
+    with SampleStore(out / "samples.sqlite") as st:
+        after = st.records()
+    assert len(after) == 60
+    assert all(same(a, b) for a, b in zip(before, after, strict=False))  # every committed row, unchanged
+    for e in (1, 2, 3):
+        assert sorted(r.step for r in after if r.epoch == e) == list(range(20))
+    assert metrics[2]["tasks"]["reach"]["epoch_steps"] == 20  # replayed + new steps of the interrupted epoch
+    assert (out / "fig5_confidence_maps.png").exists()
+    # resuming a finished run only rewrites its figures
+    again = run_experiment(cfg, make_planar_envs(cfg), out, resume=True, progress=False)
+    assert again == metrics

@@ -1,0 +1,154 @@
+"""The sample store keeps every committed row through a SIGKILL; checkpoints round-trip with weights_only."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from confsm.config import StateConfig, TaskConfig
+from confsm.learner import TaskLearner
+from confsm.store import (
+    SampleStore,
+    StepRecord,
+    checkpoint_path,
+    latest_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def record(step, valid=True):
+    s = np.array([1.5, 2.25]) + step
+    return StepRecord(
+        task="reach",
+        epoch=1,
+        step=step,
+        time=float(step),
+        s=s,
+        s_next=s + 1 if valid else None,
+        u_cmd=np.array([3.0, -4.0]),
+        u=np.array([3.0, -1.0]),
+        ds=np.ones(2) if valid else None,
+        mode="S",
+        goal=np.array([7.0, 8.0]),
+        goal_cell=9,
+        clipped=True,
+        valid=valid,
+        e_u=0.5 if valid else None,
+        e_s=1.5 if valid else None,
+        e_p=2.0 if valid else None,
+        cell=3,
+        scored=valid,
+        c_control=0.1,
+        c_prediction=0.2,
+    )
+
+
+def same(a: StepRecord, b: StepRecord) -> bool:
+    for k, v in vars(a).items():
+        w = getattr(b, k)
+        if isinstance(v, np.ndarray) or isinstance(w, np.ndarray):
+            if v is None or w is None or not np.array_equal(v, w):
+                return False
+        elif v != w:
+            return False
+    return True
+
+
+def test_rows_round_trip(tmp_path):
+    with SampleStore(tmp_path / "s.sqlite") as st:
+        st.add(record(0))
+        st.add(record(1, valid=False))
+        got = st.records()
+        assert st.count("reach", 1) == 2 and st.count("other") == 0
+    assert same(got[0], record(0)) and same(got[1], record(1, valid=False))
+    with SampleStore(tmp_path / "s.sqlite") as st:  # reopened
+        assert [r.step for r in st.records(min_epoch=1)] == [0, 1] and st.records(min_epoch=2) == []
+
+
+def test_a_step_is_stored_once(tmp_path):
+    import sqlite3
+
+    with SampleStore(tmp_path / "s.sqlite") as st:
+        st.add(record(0))
+        with pytest.raises(sqlite3.IntegrityError):
+            st.add(record(0))
+
+
+CHILD = """
+import sys
+sys.path.insert(0, {root!r})
+from tests.test_store import record
+from confsm.store import SampleStore
+st = SampleStore({path!r})
+for i in range(100000):
+    st.add(record(i))
+    print(i, flush=True)  # only after the commit returned
+"""
+
+
+def test_every_committed_row_survives_sigkill(tmp_path):
+    path = tmp_path / "s.sqlite"
+    child = subprocess.Popen(
+        [sys.executable, "-c", CHILD.format(root=str(ROOT), path=str(path))], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        last = -1
+        deadline = time.monotonic() + 60
+        while last < 200 and time.monotonic() < deadline:
+            line = child.stdout.readline()
+            if not line:
+                break
+            last = int(line)
+        os.kill(child.pid, signal.SIGKILL)
+        child.wait(timeout=30)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+        child.stdout.close()
+    assert last >= 200
+    with SampleStore(path) as st:
+        rows = st.records()
+    steps = [r.step for r in rows]
+    assert steps == list(range(len(steps)))  # no gap, no torn row
+    assert len(steps) >= last + 1  # every row reported committed is there
+    assert same(rows[last], record(last))
+
+
+def test_checkpoint_round_trip_restores_weights_confidence_and_rng(tmp_path):
+    cfg = TaskConfig(
+        part="arm",
+        joints=["a", "b"],
+        state=StateConfig(kind="marker", cameras=["eye"]),
+        state_low=[0.0, 0.0],
+        state_high=[320.0, 240.0],
+    )
+    a = TaskLearner("reach", cfg, seed=1)
+    a.control.values[1, 2] = 0.7
+    a.control_global.value = 0.3
+    a.explorer.given_up.add((4, 4))
+    a.explorer.clipped_tries[(4, 4)] = 2
+    a.explore_rng.random(5)
+    folder = tmp_path / "ck"
+    folder.mkdir()
+    save_checkpoint(checkpoint_path(folder, 3), {"epoch": 3, "task": a.state_dict()})
+    save_checkpoint(checkpoint_path(folder, 12), {"epoch": 12, "task": a.state_dict()})
+    assert latest_checkpoint(folder).name == "epoch_012.pt"
+    assert not list(folder.glob(".*tmp"))  # written by rename
+    b = TaskLearner("reach", cfg, seed=99)
+    b.load_state_dict(load_checkpoint(checkpoint_path(folder, 3))["task"])  # weights_only=True inside
+    s, ds = np.array([[10.0, 20.0]]), np.array([[3.0, 1.0]])
+    np.testing.assert_array_equal(a.models.control(s, ds), b.models.control(s, ds))
+    assert b.control.values[1, 2] == 0.7 and b.control_global.value == 0.3
+    assert b.explorer.given_up == {(4, 4)} and b.explorer.clipped_tries == {(4, 4): 2}
+    assert a.explore_rng.random() == b.explore_rng.random()
+    assert a.train_rng.random() == b.train_rng.random()
+    assert b.explorer.rng is b.explore_rng  # the explorer draws from the restored generator
