@@ -92,6 +92,9 @@ def test_replaying_stored_steps_gives_back_the_confidence_exactly(tmp_path):
     np.testing.assert_array_equal(learner.control.values, after2["tasks"]["reach"]["control"].numpy())
     np.testing.assert_array_equal(learner.prediction.values, after2["tasks"]["reach"]["prediction"].numpy())
     assert learner.control_global.value == after2["tasks"]["reach"]["control_global"]
+    changed = load_experiment(PLANAR, ["epochs=2", "steps_per_epoch=15", "iterations=301"])
+    with pytest.raises(ValueError, match="differs from this config"):
+        run_experiment(changed, make_planar_envs(changed), tmp_path, resume=True, progress=False)
 
 
 CHILD = """
@@ -163,3 +166,30 @@ def test_resume_after_sigkill_mid_epoch_keeps_every_sample(tmp_path):
     # resuming a finished run only rewrites its figures
     again = run_experiment(cfg, make_planar_envs(cfg), out, resume=True, progress=False)
     assert again == metrics
+
+
+@pytest.mark.parametrize(
+    "override, field, expected",
+    [
+        ("tasks.reach.exploration.goal=nearest", "tasks.reach.exploration.goal", "'most_confident_neighbour'"),
+        ("tasks.reach.confidence.grid=[8]", "tasks.reach", "2 cell counts"),
+        ("tasks.reach.network.eta=fast", "tasks.reach.network.eta", "float"),
+        ("tasks.reach.exploration.goal=fixed", "tasks.reach.exploration", "goal_state"),
+    ],
+)
+def test_bad_experiment_config_names_file_field_and_expectation(override, field, expected):
+    with pytest.raises(_config.ConfigError) as e:
+        load_experiment(PLANAR, [override])
+    assert str(PLANAR) in str(e.value) and field in str(e.value) and expected in str(e.value)
+
+
+def test_paper_values_are_the_defaults():
+    cfg = load_experiment(ROOT / "configs/experiments/james_active.yaml")
+    t = cfg.tasks["reach"]
+    assert (cfg.epochs, cfg.steps_per_epoch, cfg.iterations, cfg.dt) == (20, 30, 10000, 1.0)
+    assert (t.network.hidden, t.network.eta, t.network.tau, t.network.init_range) == (100, 0.05, 1.0, 1.0)
+    assert (t.motor.low, t.motor.high, t.motor.gain, t.confidence.alpha) == (-0.5, 0.5, 10.0, 0.1)
+    assert t.exploration.goal == "most_confident_neighbour" and t.confidence.grid == [8, 8]
+    ex = t.exploration
+    assert not ex.score_only_u_space and not ex.skip_clipped and ex.give_up_after_clipped == 0
+    assert load_experiment(ROOT / "configs/experiments/james_passive.yaml").tasks["reach"].exploration.mode == "passive"
