@@ -243,3 +243,25 @@ def test_several_parts_share_one_host_bus(virtual_rig):
     # both closed: the shared receiver is gone, a new driver starts a new one
     with MotionControl("arm", arm, virtual_rig.bus, reply_timeout=2.0) as mc:
         assert mc.control_modes() == [p.ControlMode.IDLE] * 2
+
+
+def test_velocity_mode_and_encoder_speeds(virtual_rig):
+    with MotionControl("arm", virtual_rig.joints, virtual_rig.bus, reply_timeout=2.0) as mc:
+        mc.set_control_mode("velocity", joints=["j1", "j2"])
+        start = fresh_encoders(mc, after=mc.clock())
+        mc.velocity_move([-20.0, 30.0], joints=["j1", "j2"])
+        deadline = time.monotonic() + WAIT
+        while abs(mc.encoders()[0][2] - start[2]) < 6.0:  # 0.2 s at 30 deg/s, well inside the limits
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        speeds = []
+        for _ in range(5):  # the median of several windows: one may hold a scheduling stall
+            speeds.append(mc.encoder_speeds(["j1", "j2"]))
+            time.sleep(0.06)
+        assert np.median(speeds, axis=0) == pytest.approx([-20.0, 30.0], rel=0.2)
+        assert not mc.motion_done(["j2"])
+        mc.stop()
+        mc.wait_motion_done(timeout=WAIT)
+        held = fresh_encoders(mc, after=mc.clock())
+        time.sleep(0.1)
+        assert fresh_encoders(mc, after=mc.clock()) == pytest.approx(held, abs=0.02)

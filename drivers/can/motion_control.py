@@ -39,6 +39,7 @@ from drivers.can.config import JointConfig
 log = logging.getLogger(__name__)
 
 MIN_COMMAND_INTERVAL = 0.080  # s between POSITION_MOVEs to one joint before the host warns (as YARP does)
+SPEED_WINDOW = 0.05  # clock s that encoder_speeds() averages over: reception stamps jitter by ms
 
 
 class MotionControlError(RuntimeError):
@@ -179,6 +180,7 @@ class MotionControl:
         self._stamp = np.full(n, np.nan)
         self._rx_wall = np.full(n, np.nan)
         self._speed = np.full(n, np.nan)
+        self._anchor = np.full((n, 2), np.nan)  # (deg, stamp) where the current speed window began
         self._faults = np.zeros(n, dtype=int)
         self._last_move = np.full(n, -np.inf)
         self._status: dict[int, p.Status] = {}
@@ -254,9 +256,11 @@ class MotionControl:
                 if i is None:
                     continue
                 deg = ticks / self._tpd[i]
-                dt = stamp - self._stamp[i]
-                if dt > 0:  # NaN (first frame) and equal stamps keep the last estimate
-                    self._speed[i] = (deg - self._pos[i]) / dt
+                a_deg, a_stamp = self._anchor[i]
+                if not stamp - a_stamp < SPEED_WINDOW:  # window complete, or the first frame (NaN)
+                    if stamp > a_stamp:
+                        self._speed[i] = (deg - a_deg) / (stamp - a_stamp)
+                    self._anchor[i] = deg, stamp
                 self._pos[i], self._stamp[i], self._rx_wall[i] = deg, stamp, wall
             self._cond.notify_all()
 
@@ -410,6 +414,18 @@ class MotionControl:
             self._send(i, p.Cmd.POSITION_MOVE, target=round(deg * j.ticks_per_deg), speed=speed)
         return clamped
 
+    def velocity_move(self, speeds: Sequence[float], joints: Joints = None, acc: float = 0.0) -> None:
+        """In velocity mode: run at `speeds` (deg/s), reached at `acc` deg/s^2 (0: at once); stops at the limits."""
+        idx = self._indices(joints)
+        speeds = np.asarray(speeds, dtype=float)
+        if speeds.shape != (len(idx),) or not np.all(np.isfinite(speeds)) or acc < 0:
+            raise ValueError(f"{self.part}: {len(idx)} finite speeds and acc >= 0, got {speeds}, {acc}")
+        self._check_faults(idx)
+        for i, v in zip(idx, speeds, strict=True):
+            tpd = self.joints[i].ticks_per_deg
+            vel = int(np.clip(round(v * tpd / 10), -(2**15), 2**15 - 1))
+            self._send(i, p.Cmd.VELOCITY_MOVE, vel=vel, acc=min(round(acc * abs(tpd) / 10), 2**15 - 1))
+
     def relative_move(self, deltas: Sequence[float], joints: Joints = None) -> np.ndarray:
         """Move by `deltas` (deg) from the current encoder positions; returns the targets sent."""
         idx = self._indices(joints)
@@ -469,7 +485,7 @@ class MotionControl:
             return self._pos[idx].copy(), self._stamp[idx].copy()
 
     def encoder_speeds(self, joints: Joints = None) -> np.ndarray:
-        """deg per clock() second between the last two broadcasts (noisy: reception-time stamps)."""
+        """deg per clock() second, from the broadcasts over the last SPEED_WINDOW (updated that often)."""
         idx = self._indices(joints)
         self._fresh(idx)
         with self._cond:
