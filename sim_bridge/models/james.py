@@ -10,8 +10,10 @@ conventions:
 - `r_shoulder_yaw` > 0 rotates the upper arm inward (the flexed forearm swings toward the body);
 - `r_elbow` > 0 flexes the forearm forward.
 The wrist is rigid. One fixed eye camera sits in the head, looking down at the hand's
-workspace; a green sphere on the hand is the visual marker. No contacts, gravity compensated
-bodies, position actuators (kp 30 N m/rad, kv 2 N m s/rad), no shadows.
+workspace; a green sphere on the hand is the visual marker, seen against a plain black
+background (no table or wall: on a CPU renderer every covered pixel costs, and the paper-sized
+run renders thousands of frames). No contacts, gravity compensated bodies, position actuators
+(kp 30 N m/rad, kv 2 N m s/rad), no shadows, no anti-aliasing, coarse tessellation.
 
 Frame: x forward, y left, z up, origin at the waist.
 """
@@ -83,8 +85,6 @@ def mjcf(robot_cfg: RobotConfig, sim: SimConfig) -> str:
   <worldbody>
     <light name="top" directional="true" pos="0 0 2" dir="0.2 0.1 -1" castshadow="false"
            diffuse="0.5 0.5 0.5" specular="0 0 0"/>
-    <geom name="table" type="box" pos="0.6 -0.2 -0.25" size="0.6 1.0 0.02" rgba="0.55 0.5 0.45 1"/>
-    <geom name="wall" type="box" pos="1.2 0 0.3" size="0.02 2.0 1.5" rgba="0.5 0.5 0.55 1"/>
     <body name="torso">
       <geom name="torso" type="box" pos="0 0 0.12" size="0.06 0.1 0.14"/>
       <geom name="neck" type="capsule" fromto="0 0 0.26 0 0 0.33" size="0.025"/>
