@@ -1,0 +1,50 @@
+# iCub, two concurrent learning processes (paper section III-C, Table IV), through the HAL like James.
+# fixation: s = (xL, yL, xR, yR), the hand marker in the left and right eye images (pixels);
+#           u = displacements of eyes_version, eyes_tilt, eyes_vergence (part head).
+#           s* is fixed at the image centres. The paper writes (0, 0, 0, 0) for coordinates centred
+#           on the image; our state is in raw pixels, so the goal is the principal points
+#           ((width - 1) / 2, (height - 1) / 2) = (159.5, 119.5) of configs/robots/icub.yaml's cameras.
+# reaching: s = (version, tilt, vergence) eye angles in degrees: the gaze, which is where the hand
+#           is while fixation holds it at the image centres; u = displacements of the upper-arm roll
+#           (r_shoulder_yaw), shoulder pitch (r_shoulder_pitch) and elbow (r_elbow) of right_arm;
+#           s* uniform at random over the state range.
+# The eyes step five times as often as the arm (interval 0.2 s against 1.0 s robot time), so in one
+# epoch of K = 30 arm steps the eyes take 150. One global confidence per task decides U/S (the
+# paper's "representative state confidence"); the maps are kept for the coverage metrics.
+# Fixation is listed first: it settles the reaching state, and metrics.py evaluates it first.
+# The reaching state range is the eyes' joint range; the gaze the hand can actually be fixated at is
+# smaller (the held-out set, configs/experiments/heldout/icub_reaching.npz, records it).
+name: icub_fixation_reaching
+environment: robot
+robot: ../robots/icub.yaml
+seed: 0
+epochs: 20
+steps_per_epoch: 30
+iterations: 10000
+dt: 1.0
+tasks:
+  fixation:
+    part: head
+    joints: [eyes_version, eyes_tilt, eyes_vergence]
+    state:
+      kind: marker
+      cameras: [left, right]
+    state_low: [0.0, 0.0, 0.0, 0.0]
+    state_high: [320.0, 240.0, 320.0, 240.0]
+    interval: 0.2
+    steps_per_epoch: 150
+    confidence: {kind: global, grid: [4, 4, 4, 4]}
+    exploration: {mode: active, goal: fixed, goal_state: [159.5, 119.5, 159.5, 119.5]}
+  reaching:
+    part: right_arm
+    joints: [r_shoulder_yaw, r_shoulder_pitch, r_elbow]
+    state:
+      kind: joints
+      part: head
+      joints: [eyes_version, eyes_tilt, eyes_vergence]
+    state_low: [-50.0, -35.0, 0.0]
+    state_high: [50.0, 15.0, 50.0]
+    interval: 1.0
+    steps_per_epoch: 30
+    confidence: {kind: global, grid: [6, 6, 6]}
+    exploration: {mode: active, goal: uniform}

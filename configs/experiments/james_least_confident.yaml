@@ -1,0 +1,25 @@
+# James, 2-D visual reaching (paper section III-B, Table II/III): active motor babbling with the
+# least-confident-neighbour goal.
+# s = the green hand marker (x, y) in the eye camera; u = displacements of the upper-arm
+# roll (r_shoulder_yaw) and the shoulder pitch (r_shoulder_pitch). Every value not set here
+# is the paper's (Table III) or our documented choice (confsm/config.py).
+name: james_least_confident
+environment: robot
+robot: ../robots/james.yaml
+seed: 0
+epochs: 20
+steps_per_epoch: 30
+iterations: 10000
+dt: 1.0
+tasks:
+  reach:
+    part: right_arm
+    joints: [r_shoulder_yaw, r_shoulder_pitch]
+    state:
+      kind: marker
+      cameras: [eye]
+    state_low: [0.0, 0.0]
+    state_high: [320.0, 240.0]
+    confidence: {kind: map, grid: [8, 8]}
+    # What the paper's next sentence describes: s* = the least confident neighbouring cell; no fixes.
+    exploration: {mode: active, goal: least_confident_neighbour}
