@@ -26,6 +26,7 @@ import hashlib
 import json
 import math
 import os
+import struct
 import tempfile
 import xml.etree.ElementTree as ET
 from importlib import metadata
@@ -50,6 +51,8 @@ EYE_RANGES = {"eyes_tilt": (-35.0, 15.0), "l_eye_pan": (-50.0, 50.0), "r_eye_pan
 # the notes (a 50 deg step settles to < 0.5 deg in 0.5 s), light eyes with armature.
 GAINS = {"torso": (300.0, 30.0), "neck": (30.0, 2.0), "eyes": (2.0, 0.08), "l_": (30.0, 2.0), "r_": (30.0, 2.0)}
 EYE_ARMATURE = 2e-3
+# Meshes with more triangles than this are simplified to vertex clusters of MESH_CELL (m).
+MESH_SIMPLIFY_ABOVE, MESH_CELL = 3000, 0.005
 MARKER_OFFSET = (0.0, 0.0, 0.012)  # in r_hand_dh_frame: on the palm (its normal is +z)
 
 
@@ -144,7 +147,9 @@ def mjcf(robot_cfg: RobotConfig, sim: SimConfig) -> str:
     head = data.body("head")
     head_pos, head_rot = head.xpos.copy(), head.xmat.reshape(3, 3).copy()
 
-    root.find("compiler").set("meshdir", str(meshdir))
+    root.find("compiler").attrib.pop("meshdir", None)
+    for mesh in root.find("asset").iter("mesh"):
+        _inline_mesh(mesh, meshdir / mesh.attrib.pop("file"))
     _options(root, robot_cfg)
     bodies = {b.get("name"): b for b in root.iter("body")}
     for body in bodies.values():
@@ -180,6 +185,44 @@ def mjcf(robot_cfg: RobotConfig, sim: SimConfig) -> str:
         target = {"tendon": name} if name in ("eyes_version", "eyes_vergence") else {"joint": name}
         ET.SubElement(actuator, "position", name=name, kp=str(kp), kv=str(kv), **target)
     return ET.tostring(root, encoding="unicode")
+
+
+def _read_stl(path: Path) -> np.ndarray:
+    """Triangles (N x 3 x 3, file units) of a binary STL."""
+    data = path.read_bytes()
+    (n,) = struct.unpack_from("<I", data, 80)
+    rec = np.dtype([("normal", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")])
+    return np.frombuffer(data, rec, count=n, offset=84)["v"].astype(float)
+
+
+def _cluster(tri: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
+    """Vertex-clustering simplification: vertices merged per `cell`-sized cube, collapsed triangles dropped."""
+    pts = tri.reshape(-1, 3)
+    _, inv = np.unique(np.floor(pts / cell).astype(np.int64), axis=0, return_inverse=True)
+    inv = inv.ravel()
+    vert = np.zeros((inv.max() + 1, 3))
+    np.add.at(vert, inv, pts)
+    vert /= np.bincount(inv)[:, None]
+    face = inv.reshape(-1, 3)
+    face = face[(face[:, 0] != face[:, 1]) & (face[:, 1] != face[:, 2]) & (face[:, 2] != face[:, 0])]
+    _, first = np.unique(np.sort(face, axis=1), axis=0, return_index=True)
+    used, face = np.unique(face[np.sort(first)], return_inverse=True)
+    return vert[used], face.reshape(-1, 3)
+
+
+def _inline_mesh(mesh: ET.Element, path: Path) -> None:
+    """Replace a mesh file by its triangles inline, simplified when it is large (CPU rendering cost scales with
+    triangles; at 320x240 a few mm are about a pixel). Placement is unchanged: MuJoCo centres inline and file
+    meshes alike."""
+    tri = _read_stl(path)
+    scale = float(mesh.get("scale", "1").split()[0])
+    if len(tri) > MESH_SIMPLIFY_ABOVE:
+        vert, face = _cluster(tri, MESH_CELL / scale)
+    else:
+        vert, face = _cluster(tri, 1e-6 / scale)  # only merges coincident corners
+    mesh.attrib.pop("content_type", None)
+    mesh.set("vertex", " ".join(f"{x:.5g}" for x in vert.ravel()))
+    mesh.set("face", " ".join(map(str, face.ravel())))
 
 
 def _options(root: ET.Element, robot_cfg: RobotConfig) -> None:
