@@ -15,8 +15,10 @@ URDF importer finds the meshes, and is compiled once; the saved MJCF is then edi
   configured intrinsics, the head shell in geom group `HIDDEN_FROM_EYES` (it has no eye holes);
 - a green marker sphere on the right palm (`r_hand_dh_frame`), a table and a wall, lights without shadows.
 
-The compiled model is cached (`~/.cache/confsm/models/icub-<key>.mjb`, key = icub-models and
-MuJoCo versions, this file's text and the build inputs); meshes stay in the installed package.
+Meshes are read from the installed package at build time and inlined, the large ones simplified
+(vertex clustering, 5 mm: the eye renders cost half as much on a CPU renderer). The compiled
+model is cached (`~/.cache/confsm/models/icub-<key>.mjb`, key = icub-models and MuJoCo
+versions, this file's text and the build inputs); no mesh is committed.
 iCub root frame: x backward, y right, z up; the robot faces -x.
 """
 
@@ -133,7 +135,7 @@ def _fmt(v) -> str:
 
 
 def mjcf(robot_cfg: RobotConfig, sim: SimConfig) -> str:
-    """The edited MJCF text (meshes referenced from the installed icub-models package)."""
+    """The edited MJCF text (self-contained: meshes inline)."""
     for name in robot_cfg.cameras:
         if name not in CAMERAS:
             raise ValueError(f"iCub cameras are {sorted(CAMERAS)}, not {name!r}")
