@@ -5,10 +5,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from linear_head import Head, image_jacobian, make_envs
 
 from confsm.confidence import ConfidenceMap
 from confsm.config import load_experiment
-from confsm.env import Transition
 from confsm.experiment import run_experiment
 from confsm.metrics import (
     BroydenServo,
@@ -170,65 +170,6 @@ def test_evaluator_writes_metrics_every_epoch(tmp_path):
 
 
 # --- two concurrent tasks, one settling the other's state (iCub-like, linear) -------------------
-class _Head:
-    """A linear stand-in for the iCub head and arm: the hand's direction (az, el, vergence) is
-    `M q_arm + c` degrees; each eye image sees it at `k` px per degree off the gaze."""
-
-    M = np.array([[1.0, 0.2, 0.0], [0.1, 0.8, 0.3], [0.0, 0.2, 0.5]])
-    c = np.array([0.0, -10.0, 20.0])
-    k, centre = 4.0, np.array([159.5, 119.5])
-
-    def __init__(self):
-        self.arm, self.eyes, self.time = np.zeros(3), np.array([0.0, -10.0, 20.0]), 0.0
-
-    def hand(self):
-        return self.M @ self.arm + self.c
-
-    def image(self):
-        az, el, d = self.hand()
-        ver, tilt, verg = self.eyes
-        x = self.k * (az - ver)
-        half = self.k * (d - verg) / 2
-        y = self.centre[1] + self.k * (el - tilt)
-        s = np.array([self.centre[0] + x + half, y, self.centre[0] + x - half, y])
-        return s if np.all((s >= 0) & (s < [320, 240, 320, 240])) else None
-
-
-class _Part:
-    # The arm's range keeps the hand's direction inside the eyes' range.
-    LIMITS = {"eyes": ([-50.0, -35.0, 0.0], [50.0, 15.0, 50.0]), "arm": ([-20.0] * 3, [20.0] * 3)}
-
-    def __init__(self, head, part, state):
-        self.head, self.part, self.state = head, part, state
-        self.motor_dim, self.state_dim = 3, 4 if state == "image" else 3
-        self.low, self.high = (np.array(v) for v in self.LIMITS[part])
-
-    def observe(self):
-        return self.head.image() if self.state == "image" else self.head.eyes.copy()
-
-    def step(self, u):
-        s, q = self.observe(), getattr(self.head, self.part)
-        reached = np.clip(q + u, self.low, self.high)
-        setattr(self.head, self.part, reached)
-        self.head.time += 0.2
-        clipped = bool(np.any(reached != q + u))
-        return Transition(s, self.observe(), np.asarray(u), reached - q, clipped, self.head.time)
-
-    def joint_positions(self):
-        return getattr(self.head, self.part).copy()
-
-    def move_to(self, q):
-        setattr(self.head, self.part, np.clip(np.asarray(q, float), self.low, self.high))
-
-    def close(self):
-        pass
-
-
-def _image_jacobian():
-    k = _Head.k
-    return np.array([[-k, 0, -k / 2], [0, -k, 0], [-k, 0, k / 2], [0, -k, 0]])
-
-
 class _Models:
     def __init__(self, phi, psi):
         self.predict, self.control = phi, psi
@@ -245,8 +186,7 @@ class _Learner:
 @pytest.fixture(scope="module")
 def head_setup():
     cfg = load_experiment(ICUB)
-    head = _Head()
-    envs = {"fixation": _Part(head, "eyes", "image"), "reaching": _Part(head, "arm", "gaze")}
+    head, envs = make_envs()
     return cfg, head, envs
 
 
@@ -263,7 +203,7 @@ def test_broyden_servo_fixates_the_linear_head(head_setup):
     s = servo(10)
     np.testing.assert_allclose(s, [159.5, 119.5, 159.5, 119.5], atol=1e-6)
     np.testing.assert_allclose(head.eyes, head.hand(), atol=1e-6)  # fixating = gaze on the hand
-    np.testing.assert_allclose(servo.jac, _image_jacobian(), atol=1e-6)
+    np.testing.assert_allclose(servo.jac, image_jacobian(), atol=1e-6)
 
 
 def test_perfect_models_score_zero_on_fixation_and_reaching(head_setup):
@@ -274,7 +214,7 @@ def test_perfect_models_score_zero_on_fixation_and_reaching(head_setup):
     assert len(fix.targets) == 20 and np.all(fix.targets == [159.5, 119.5, 159.5, 119.5])
     assert len(rea.targets) == 20 and rea.meta["settled_by"] == "fixation"
     # Reaching's held-out gaze is where the hand was: M q + c at the trial's arm pose.
-    minv, jac = np.linalg.inv(_Head.M), _image_jacobian()
+    minv, jac = np.linalg.inv(Head.M), image_jacobian()
     learners = {
         "fixation": _Learner(
             "fixation",
@@ -283,7 +223,7 @@ def test_perfect_models_score_zero_on_fixation_and_reaching(head_setup):
         ),
         "reaching": _Learner("reaching", cfg.tasks["reaching"], _Models(None, lambda s, ds: minv @ ds)),
     }
-    learners["reaching"].models.predict = lambda s, u: np.atleast_2d(u) @ _Head.M.T
+    learners["reaching"].models.predict = lambda s, u: np.atleast_2d(u) @ Head.M.T
     ev = make_evaluators(cfg, heldouts, envs)[0]
     out_f = ev(learners["fixation"], envs["fixation"], 0)
     out_r = ev(learners["reaching"], envs["reaching"], 0)

@@ -1,0 +1,416 @@
+"""`confsm report RUN_DIR [RUN_DIR ...]`: the paper's figures from run folders, and a report.md.
+
+From each run's config, metrics.jsonl, sample store and held-out evaluations (`eval/`, written by
+`confsm.metrics.HeldOutEvaluator`):
+- Fig. 5 left and right (`confsm.figures`: confidence maps at epochs 0, 5, 10, 15, 20 and S-space
+  steps per epoch; with several runs side by side, e.g. the paper's prediction/active,
+  control/active, prediction/passive, control/passive columns);
+- Fig. 6 `fig6_prediction_<task>.png`: prediction trials at the last evaluation: the state, the
+  real next state and Phi's prediction (blue cross), over the image (or the gaze angles);
+- Fig. 7 `fig7_reaching_<task>.png`: the closed-loop reaching trials: start, path, target (blue cross);
+- Fig. 9 `fig9_confidence_activeness.png`: per task and run, the global control confidence (eq. 12
+  replayed from the stored errors) and the activeness rate (share of S-space steps over the last
+  K steps) against the task's exploration steps (robot time would include the evaluations);
+  for the iCub runs the paper's fixation/reaching x active/random panels;
+- `heldout_<task>.png`: held-out reaching error, success, prediction error and coverages per epoch.
+Multi-dimensional states are drawn as 2-D views: each camera of a marker state, or pairs of angles.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import yaml  # noqa: E402
+
+from confsm.figures import write_comparison, write_run_figures  # noqa: E402
+from confsm.store import SampleStore  # noqa: E402
+
+HELDOUT_CURVES = [
+    ("heldout_reach_error", "held-out reaching error"),
+    ("heldout_reach_success", "reaching success rate"),
+    ("heldout_prediction_error", "held-out prediction error"),
+    ("heldout_coverage", "coverage (reachable cells visited)"),
+    ("heldout_confidence_coverage", "confidence coverage (C > 0.5)"),
+]
+
+
+class Run:
+    """One run folder, read back."""
+
+    def __init__(self, path: str | Path, label: str | None = None):
+        self.path = Path(path)
+        self.cfg = yaml.safe_load((self.path / "config.yaml").read_text())
+        text = (self.path / "metrics.jsonl").read_text() if (self.path / "metrics.jsonl").exists() else ""
+        self.metrics = [json.loads(x) for x in text.splitlines() if x.strip()]
+        self.label = label or self.cfg["name"]
+        self.tasks = list(self.cfg["tasks"])
+
+    def series(self, task: str, key: str) -> tuple[np.ndarray, np.ndarray]:
+        """(samples, values) over the epochs where `key` was measured."""
+        pts = [(m["tasks"][task]["samples"], m["tasks"][task].get(key)) for m in self.metrics]
+        pts = [(x, y) for x, y in pts if y is not None]
+        return np.array([p[0] for p in pts], float), np.array([p[1] for p in pts], float)
+
+    def last_eval(self, task: str, with_paths: bool = False) -> tuple[int, dict[str, np.ndarray]] | None:
+        """The latest `eval/<task>_epoch_NNN.npz` (with reaching paths if asked), as (epoch, arrays)."""
+        for f in sorted((self.path / "eval").glob(f"{task}_epoch_[0-9][0-9][0-9].npz"), reverse=True):
+            with np.load(f) as z:
+                if with_paths and "paths" not in z.files:
+                    continue
+                return int(f.stem.rsplit("_", 1)[1]), {k: z[k] for k in z.files}
+        return None
+
+    def store_series(self, task: str) -> dict[str, np.ndarray]:
+        """Per step of `task`: robot time, S-space flag, global control confidence after the step."""
+        with SampleStore(self.path / "samples.sqlite") as st:
+            recs = st.records(task)
+        t = self.cfg["tasks"][task]
+        alpha, sigma = t["confidence"]["alpha"], t["confidence"]["sigma_u"]
+        c, conf = 0.0, []
+        for r in recs:  # eq. 11-12 on the scored steps, as GlobalConfidence did during the run
+            if r.scored:
+                c = (1 - alpha) * c + alpha * math.exp(-(r.e_u**2) / (2 * sigma**2))
+            conf.append(c)
+        return {
+            "time": np.array([r.time for r in recs], float),
+            "s_space": np.array([r.mode == "S" for r in recs], float),
+            "confidence": np.array(conf, float),
+            "cell_confidence": np.array([np.nan if r.c_control is None else r.c_control for r in recs], float),
+        }
+
+    def steps_per_epoch(self, task: str) -> int:
+        k = self.cfg["tasks"][task].get("steps_per_epoch")
+        return int(k if k is not None else self.cfg["steps_per_epoch"])
+
+
+# --- views of a state -------------------------------------------------------------------------
+def views(task_cfg: dict) -> list[tuple[int, int, str, list[float]]]:
+    """2-D views of a state: (dim x, dim y, title, [x0, x1, y0, y1] limits), image y pointing down."""
+    lo, hi = task_cfg["state_low"], task_cfg["state_high"]
+    st = task_cfg["state"]
+    if st["kind"] == "marker":
+        return [
+            (2 * i, 2 * i + 1, f"{cam} image (px)", [lo[2 * i], hi[2 * i], hi[2 * i + 1], lo[2 * i + 1]])
+            for i, cam in enumerate(st["cameras"])
+        ]
+    names = st["joints"]
+    pairs = [(0, 1)] if len(names) == 2 else [(0, 1), (0, 2)] if len(names) >= 3 else [(0, 0)]
+    return [(a, b, f"{names[a]} / {names[b]} (deg)", [lo[a], hi[a], lo[b], hi[b]]) for a, b in pairs]
+
+
+def _setup_view(ax, view):
+    _, _, title, lim = view
+    ax.set_xlim(lim[0], lim[1])
+    ax.set_ylim(lim[2], lim[3])
+    ax.set_title(title, fontsize=9)
+    ax.set_aspect("equal" if "image" in title else "auto")
+    ax.tick_params(labelsize=7)
+
+
+# --- figures ----------------------------------------------------------------------------------
+def fig_prediction(run: Run, task: str, path: Path, trials: int = 12) -> Path | None:
+    """Fig. 6: held-out prediction trials: s (dot), real next state (circle), Phi's prediction (blue cross)."""
+    ev = run.last_eval(task)
+    if ev is None:
+        return None
+    epoch, z = ev
+    vs = views(run.cfg["tasks"][task])
+    s = z["pred_s"][:trials]
+    real, pred = s + z["pred_ds"][:trials], s + z["pred_hat"][:trials]
+    fig, axes = plt.subplots(1, len(vs), figsize=(max(5.6, 4.2 * len(vs)), 3.8), squeeze=False)
+    for ax, v in zip(axes[0], vs, strict=True):
+        a, b = v[0], v[1]
+        for i in range(len(s)):
+            ax.plot([s[i, a], real[i, a]], [s[i, b], real[i, b]], "-", color="0.5", lw=1)
+            ax.plot([s[i, a], pred[i, a]], [s[i, b], pred[i, b]], ":", color="tab:blue", lw=1)
+        ax.plot(s[:, a], s[:, b], "k.", ms=4, label="state s")
+        ax.plot(real[:, a], real[:, b], "o", mfc="none", color="tab:green", ms=6, label="real next state")
+        ax.plot(pred[:, a], pred[:, b], "x", color="tab:blue", ms=6, label="predicted s + Phi(s, u)")
+        _setup_view(ax, v)
+    err = np.linalg.norm(z["pred_hat"] - z["pred_ds"], axis=1)
+    axes[0, 0].legend(fontsize=7, loc="best")
+    fig.suptitle(
+        f"{run.label}, {task}: prediction trials, epoch {epoch}\nheld-out mean error {err.mean():.2f}", fontsize=9
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def fig_reaching(run: Run, task: str, path: Path) -> Path | None:
+    """Fig. 7: held-out reaching trials: start (dot), closed-loop path, end (square), target (blue cross)."""
+    ev = run.last_eval(task, with_paths=True)
+    if ev is None:
+        return None
+    epoch, z = ev
+    vs = views(run.cfg["tasks"][task])
+    rate = run.metrics[-1]["tasks"][task].get("heldout_reach_success")
+    fig, axes = plt.subplots(1, len(vs), figsize=(max(5.6, 4.2 * len(vs)), 3.8), squeeze=False)
+    for ax, v in zip(axes[0], vs, strict=True):
+        a, b = v[0], v[1]
+        for i, p in enumerate(z["paths"]):
+            p = p[~np.isnan(p).any(1)]
+            if not len(p):
+                continue
+            colour = "tab:red" if z["lost"][i] else "tab:green" if z["final_error"][i] <= _tol(run, task) else "0.4"
+            ax.plot(p[:, a], p[:, b], "-", color=colour, lw=1)
+            ax.plot(p[0, a], p[0, b], ".", color=colour, ms=5)
+            ax.plot(p[-1, a], p[-1, b], "s", mfc="none", color=colour, ms=4)
+        ax.plot(z["targets"][:, a], z["targets"][:, b], "x", color="tab:blue", ms=7, label="target")
+        _setup_view(ax, v)
+    axes[0, 0].legend(fontsize=7, loc="best")
+    fig.suptitle(
+        f"{run.label}, {task}: reaching trials, epoch {epoch}\nmean final error {z['final_error'].mean():.2f}, "
+        f"success {'–' if rate is None else f'{rate:.0%}'} (green: within {_tol(run, task):g}, red: state lost)",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _tol(run: Run, task: str) -> float:
+    t = run.cfg["tasks"][task]
+    given = (t.get("evaluation") or {}).get("tolerance")
+    return float(given) if given is not None else (5.0 if t["state"]["kind"] == "marker" else 2.0)
+
+
+def fig_confidence_activeness(runs: Sequence[Run], path: Path) -> Path:
+    """Fig. 9: rows = tasks, columns = runs; global control confidence and activeness rate per exploration step."""
+    tasks = list(dict.fromkeys(t for r in runs for t in r.tasks))
+    fig, axes = plt.subplots(len(tasks), len(runs), figsize=(4.2 * len(runs), 2.6 * len(tasks)), squeeze=False)
+    for j, run in enumerate(runs):
+        for i, task in enumerate(tasks):
+            ax = axes[i, j]
+            if task not in run.tasks:
+                ax.axis("off")
+                continue
+            d = run.store_series(task)
+            k = run.steps_per_epoch(task)
+            if len(d["time"]):
+                rate = np.convolve(d["s_space"], np.ones(k), "full")[: len(d["s_space"])] / np.minimum(
+                    np.arange(1, len(d["s_space"]) + 1), k
+                )
+                step = np.arange(1, len(d["time"]) + 1)
+                ax.plot(step, d["confidence"], color="tab:blue", label="confidence (global C)")
+                if run.cfg["tasks"][task]["confidence"]["kind"] == "map":
+                    ax.plot(
+                        step,
+                        d["cell_confidence"],
+                        ".",
+                        color="tab:blue",
+                        ms=1.5,
+                        alpha=0.3,
+                        label="C of the visited cell",
+                    )
+                ax.plot(step, rate, color="tab:orange", label=f"activeness rate (S-space share, last {k})")
+            ax.set_ylim(0, 1.02)
+            ax.set_title(f"{task}, {run.label}", fontsize=9)
+            ax.set_xlabel(f"exploration steps of {task}", fontsize=8)
+            ax.tick_params(labelsize=7)
+            if i == 0 and j == 0:
+                ax.legend(fontsize=6, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def fig_heldout(runs: Sequence[Run], task: str, path: Path) -> Path | None:
+    """Held-out metrics per epoch against the number of samples, one line per run."""
+    keys = [(k, t) for k, t in HELDOUT_CURVES if any(len(r.series(task, k)[0]) for r in runs if task in r.tasks)]
+    if not keys:
+        return None
+    fig, axes = plt.subplots(1, len(keys), figsize=(3.3 * len(keys), 3.0), squeeze=False)
+    for ax, (key, title) in zip(axes[0], keys, strict=True):
+        for run in runs:
+            if task in run.tasks:
+                x, y = run.series(task, key)
+                ax.plot(x, y, "-o", ms=3, label=run.label)
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("samples", fontsize=8)
+        ax.tick_params(labelsize=7)
+        if key == "heldout_reach_error" or key == "heldout_prediction_error":
+            ax.set_yscale("log")
+        else:
+            ax.set_ylim(0, 1.02)
+    axes[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# --- report.md --------------------------------------------------------------------------------
+def _fmt(v, pct=False) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "–"
+    return f"{v:.0%}" if pct else f"{v:.3g}"
+
+
+def _parameters(run: Run) -> list[str]:
+    c = run.cfg
+    env = c["environment"] + (f" ({c['robot']})" if c["environment"] == "robot" else "")
+    lines = [
+        f"- **{run.label}** (`{run.path}`): `{c['name']}`, environment {env}, seed {c['seed']}, "
+        f"E = {c['epochs']}, K = {c['steps_per_epoch']}, L = {c['iterations']}, dt = {c['dt']} s",
+    ]
+    for name, t in c["tasks"].items():
+        st, ex, cf, net, mo = t["state"], t["exploration"], t["confidence"], t["network"], t["motor"]
+        state = f"marker in {', '.join(st['cameras'])}" if st["kind"] == "marker" else f"{st['part']} {st['joints']}"
+        fixes = [k for k in ("score_only_u_space", "skip_clipped") if ex.get(k)]
+        if ex.get("give_up_after_clipped"):
+            fixes.append(f"give_up_after_clipped={ex['give_up_after_clipped']}")
+        lines.append(
+            f"  - task `{name}`: u = {t['part']} {t['joints']}, s = {state}; exploration {ex['mode']}"
+            + (f", goal {ex['goal']}" if ex["mode"] == "active" else "")
+            + (f" ({', '.join(fixes)})" if fixes else "")
+            + f"; confidence {cf['kind']} (grid {cf['grid']}, sigma_u {cf['sigma_u']}, sigma_s {cf['sigma_s']}, "
+            f"alpha {cf['alpha']}); MLP nh {net['hidden']}, eta {net['eta']}, tau {net['tau']}; "
+            f"Du [{mo['low']}, {mo['high']}], G {mo['gain']}"
+            + (f"; interval {t['interval']} s" if t.get("interval") else "")
+            + (f"; K {t['steps_per_epoch']}" if t.get("steps_per_epoch") else "")
+        )
+    return lines
+
+
+def _final_table(runs: Sequence[Run]) -> list[str]:
+    rows = [
+        "| run | task | epochs | samples | S-space share (last epoch) | reach error | success | "
+        "prediction error | coverage | confidence coverage | wall time (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for run in runs:
+        if not run.metrics:
+            continue
+        last = run.metrics[-1]
+        for task in run.tasks:
+            m = last["tasks"][task]
+            share = m["s_space_steps"] / m["epoch_steps"] if m.get("epoch_steps") else None
+            rows.append(
+                f"| {run.label} | {task} | {last['epoch']} | {m['samples']} | {_fmt(share, True)} | "
+                f"{_fmt(m.get('heldout_reach_error'))} | {_fmt(m.get('heldout_reach_success'), True)} | "
+                f"{_fmt(m.get('heldout_prediction_error'))} | {_fmt(m.get('heldout_coverage'), True)} | "
+                f"{_fmt(m.get('heldout_confidence_coverage'), True)} | {last['wall_time']:.1f} |"
+            )
+    return rows
+
+
+def _fig5_title(name: str) -> str:
+    """Titles of the figures `confsm.figures` writes."""
+    for prefix, title in (
+        ("fig5_confidence_maps", "Fig. 5 left: confidence maps (light = confident)"),
+        ("fig5_s_space", "Fig. 5 right: S-space steps per epoch"),
+        ("confidence", "Confidence and confidence coverage per epoch"),
+    ):
+        if name.startswith(prefix):
+            return title + name[len(prefix) : -len(".png")].replace("_", " ")
+    return name
+
+
+def write_report(
+    run_dirs: Sequence[str | Path], out_dir: str | Path | None = None, labels: Sequence[str] | None = None
+) -> Path:
+    """Figures and report.md for one run (into its folder by default) or several side by side."""
+    if not run_dirs:
+        raise ValueError("at least one run folder")
+    labels = list(labels) if labels else [None] * len(run_dirs)
+    if len(labels) != len(run_dirs):
+        raise ValueError(f"{len(labels)} labels for {len(run_dirs)} runs")
+    runs = [Run(p, lab) for p, lab in zip(run_dirs, labels, strict=True)]
+    if len(runs) > 1 and len({r.label for r in runs}) < len(runs):
+        for r in runs:
+            r.label = f"{r.label} ({r.path.name})"
+    if out_dir is None:
+        if len(runs) > 1:
+            raise ValueError("several runs: give an output folder")
+        out_dir = runs[0].path
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    figs: list[tuple[str, Path]] = []
+    if len(runs) == 1:
+        base = write_run_figures(runs[0].path)
+        if out != runs[0].path:
+            for f in base:
+                (out / f.name).write_bytes(f.read_bytes())
+        figs += [(_fig5_title(f.name), out / f.name) for f in base]
+    else:
+        for task in runs[0].tasks:
+            d = out / task if len(runs[0].tasks) > 1 else out
+            made = write_comparison({r.label: r.path for r in runs}, d, task)
+            figs += [(f"{_fig5_title(f.name)}, {task}", f) for f in made]
+    tasks = list(dict.fromkeys(t for r in runs for t in r.tasks))
+    for task in tasks:
+        f = fig_heldout(runs, task, out / f"heldout_{task}.png")
+        if f:
+            figs.append((f"held-out metrics, {task}", f))
+        for i, run in enumerate(runs):
+            if task not in run.tasks:
+                continue
+            sfx = "" if len(runs) == 1 else f"_{i}"
+            for title, make, name in (
+                ("Fig. 6 prediction trials", fig_prediction, "fig6_prediction"),
+                ("Fig. 7 reaching trials", fig_reaching, "fig7_reaching"),
+            ):
+                f = make(run, task, out / f"{name}_{task}{sfx}.png")
+                if f:
+                    figs.append((f"{title}, {task}, {run.label}", f))
+    figs.append(
+        (
+            "Fig. 9 confidence and activeness rate",
+            fig_confidence_activeness(runs, out / "fig9_confidence_activeness.png"),
+        )
+    )
+    md = ["# confsm report", "", "## Runs", "", *[x for r in runs for x in _parameters(r)], "", "## Final epoch", ""]
+    md += _final_table(runs)
+    md += [
+        "",
+        "Reaching error: mean final distance to held-out targets after the closed-loop S-space commands "
+        "(pixels, mean over cameras, for a marker state; degrees for joint angles); coverage: share of the "
+        "reachable cells (from the held-out babbling run) with a training sample; confidence coverage: "
+        "share of reachable cells with control C > 0.5 (`confsm/metrics.py`).",
+        "",
+        "## Figures",
+        "",
+    ]
+    for title, f in figs:
+        rel = f.relative_to(out) if f.is_relative_to(out) else f
+        md += [f"### {title}", "", f"![{title}]({rel})", ""]
+    if not any(r.last_eval(t) for r in runs for t in r.tasks):
+        md += [
+            "No held-out evaluations in these runs (no `eval/`): Fig. 6 and 7 and the held-out metrics are missing.",
+            "",
+        ]
+    report = out / "report.md"
+    report.write_text("\n".join(md))
+    return report
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("runs", nargs="+", help="run folder(s); several are drawn side by side (e.g. active, passive)")
+    p.add_argument("--out", help="where the figures and report.md go (default: the run folder; needed for several)")
+    p.add_argument("--labels", help="comma-separated labels for the runs (default: the experiment names)")
+
+
+def run(args: argparse.Namespace) -> int:
+    labels = args.labels.split(",") if args.labels else None
+    path = write_report(args.runs, args.out, labels)
+    print(f"confsm report: {path}", flush=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="confsm report", description=__doc__.splitlines()[0])
+    add_arguments(p)
+    return run(p.parse_args(argv))

@@ -1,0 +1,112 @@
+"""`confsm report`: figures and report.md from real (tiny) runs; Fig. 9's replayed confidence matches the run's."""
+
+from pathlib import Path
+
+import matplotlib.image
+import numpy as np
+import pytest
+from linear_head import make_envs
+
+from confsm.config import load_experiment
+from confsm.experiment import run_experiment
+from confsm.metrics import build_heldouts, make_evaluators
+from confsm.planar import make_planar_envs
+from confsm.report import Run, views, write_report
+from confsm.report import main as report_main
+
+ROOT = Path(__file__).resolve().parents[1]
+PLANAR = ROOT / "configs/experiments/planar_active.yaml"
+ICUB = ROOT / "configs/experiments/icub_fixation_reaching.yaml"
+TINY = ["epochs=3", "steps_per_epoch=12", "iterations=200"]
+
+
+def _run(path, cfg, envs, heldouts):
+    run_experiment(cfg, envs, path, progress=False, evaluators=make_evaluators(cfg, heldouts, envs, path))
+    return path
+
+
+@pytest.fixture(scope="module")
+def planar_runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("runs")
+    heldouts = build_heldouts(load_experiment(PLANAR), make_planar_envs(load_experiment(PLANAR, ["seed=77"])))
+    out = {}
+    for arm, extra in (("active", []), ("passive", ["tasks.reach.exploration.mode=passive"])):
+        cfg = load_experiment(PLANAR, TINY + extra)
+        out[arm] = _run(base / arm, cfg, make_planar_envs(cfg), heldouts)
+    return out
+
+
+def _png(path: Path) -> np.ndarray:
+    img = matplotlib.image.imread(path)
+    assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 100
+    assert img[..., :3].std() > 0.01  # something is drawn
+    return img
+
+
+def test_single_run_report(planar_runs):
+    report = write_report([planar_runs["active"]])
+    run = planar_runs["active"]
+    assert report == run / "report.md"
+    text = report.read_text()
+    for name in (
+        "fig5_confidence_maps.png",
+        "fig5_s_space.png",
+        "fig6_prediction_reach.png",
+        "fig7_reaching_reach.png",
+        "fig9_confidence_activeness.png",
+        "heldout_reach.png",
+    ):
+        assert f"]({name})" in text, name
+        _png(run / name)
+    assert "E = 3, K = 12, L = 200" in text and "goal most_confident_neighbour" in text
+    assert "| planar_active | reach | 3 | 36 |" in text
+
+
+def test_fig9_confidence_replays_the_runs_global_confidence(planar_runs):
+    run = Run(planar_runs["active"])
+    d = run.store_series("reach")
+    assert len(d["confidence"]) == 36 and set(np.unique(d["s_space"])) <= {0.0, 1.0}
+    for m in run.metrics[1:]:
+        k = m["tasks"]["reach"]["samples"]
+        assert d["confidence"][k - 1] == pytest.approx(m["tasks"]["reach"]["control_confidence_global"], abs=1e-12)
+
+
+def test_side_by_side_report(planar_runs, tmp_path):
+    out = tmp_path / "cmp"
+    assert report_main([str(planar_runs["active"]), str(planar_runs["passive"]), "--out", str(out),
+                        "--labels", "active,passive"]) == 0  # fmt: skip
+    text = (out / "report.md").read_text()
+    assert "**active**" in text and "**passive**" in text and "exploration passive" in text
+    maps = _png(out / "fig5_confidence_maps.png")
+    single = _png(planar_runs["active"] / "fig5_confidence_maps.png")
+    assert maps.shape[1] > 1.5 * single.shape[1]  # four map columns against two
+    for name in ("fig6_prediction_reach_0.png", "fig7_reaching_reach_1.png", "fig9_confidence_activeness.png"):
+        _png(out / name)
+
+
+def test_report_argument_errors(planar_runs):
+    with pytest.raises(ValueError, match="output folder"):
+        write_report([planar_runs["active"], planar_runs["passive"]])
+    with pytest.raises(ValueError, match="labels"):
+        write_report([planar_runs["active"]], labels=["a", "b"])
+
+
+def test_icub_like_report_draws_both_views_and_both_tasks(tmp_path):
+    overrides = ["epochs=2", "steps_per_epoch=6", "iterations=100", "tasks.fixation.steps_per_epoch=15"]
+    cfg = load_experiment(ICUB, overrides)
+    _, build_envs = make_envs()
+    heldouts = build_heldouts(cfg, build_envs)
+    _, envs = make_envs()
+    run = _run(tmp_path / "icub", cfg, envs, heldouts)
+    tasks = Run(run).cfg["tasks"]
+    assert [v[2] for v in views(tasks["fixation"])] == ["left image (px)", "right image (px)"]
+    assert [v[2] for v in views(tasks["reaching"])] == [
+        "eyes_version / eyes_tilt (deg)",
+        "eyes_version / eyes_vergence (deg)",
+    ]
+    text = write_report([run]).read_text()
+    for name in ("fig6_prediction_fixation.png", "fig7_reaching_reaching.png", "fig9_confidence_activeness.png"):
+        assert f"]({name})" in text
+        _png(run / name)
+    fig9 = _png(run / "fig9_confidence_activeness.png")
+    assert fig9.shape[0] > fig9.shape[1] * 0.8  # two rows (fixation, reaching) in one column
