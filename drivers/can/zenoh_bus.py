@@ -1,0 +1,343 @@
+"""python-can interface `zenoh`: a CAN bus carried over a Zenoh session.
+
+Registered through the `can.interface` entry point, so `can.Bus(interface="zenoh", channel="robot")`
+and python-can's tools (`python -m can.logger -i zenoh -c robot ...`) use it.
+
+Wire format. Frames of channel `C` are published on the key `can/C/frames`. One Zenoh sample
+carries one or more frames::
+
+    header  <B version=1> <I sender> <I seq>          9 bytes, little-endian
+    frame   <d timestamp> <I arbitration_id> <B flags> <B dlc> <B length> <data: length bytes>
+
+`sender` is a random id per bus and `seq` the sequence number of the sample's first frame
+(consecutive frames count up), so a receiver counts frames lost between two samples of one
+sender (`frames_lost`). Flags: 0x01 extended id, 0x02 remote, 0x04 error, 0x08 FD, 0x10 bit
+rate switch, 0x20 error state indicator. Samples are reliable, congestion control BLOCK,
+priority REAL_TIME; a single frame goes out express, a burst queued while a put was in
+flight goes out as one sample.
+
+Rendezvous (no `listen`, `connect` or `zenoh_config` given). Every bus of a channel derives
+the same loopback port from the channel name (or takes `port=`). The first bus to start
+listens on it; later ones fail to bind, listen on an ephemeral loopback port instead and
+connect to it. Gossip scouting (over the TCP links, never multicast) then connects every bus
+to every other, so the mesh survives the first bus exiting; a bus started after that takes
+the free port over and the others, still retrying it, join it within about half a second.
+"""
+
+from __future__ import annotations
+
+import atexit
+import contextlib
+import json
+import os
+import queue
+import struct
+import threading
+import time
+import weakref
+import zlib
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import can
+import zenoh
+
+from drivers.zenoh_session import ZenohConfig, to_zenoh_config
+
+_HEADER = struct.Struct("<BII")
+_FRAME = struct.Struct("<dIBBB")
+_VERSION = 1
+MAX_BATCH = 64  # frames per sample: about 1.5 KB, well under one Zenoh batch
+_EXTENDED, _REMOTE, _ERROR, _FD, _BRS, _ESI = 0x01, 0x02, 0x04, 0x08, 0x10, 0x20
+# Rendezvous ports live below Linux's ephemeral range (32768-60999) so that no outgoing
+# connection is handed one of them.
+PORT_BASE, PORT_SPAN = 17000, 15000
+# Zenoh settings a bus adds to its session unless given a whole zenoh_config: gossip builds the mesh, a fast retry
+# lets survivors find a new listener quickly, a short lease drops a hung peer within a second.
+_SESSION_EXTRA = {
+    "scouting/gossip/enabled": True,
+    "connect/retry": {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2},
+    "transport/link/tx/lease": 1000,
+}
+
+_open_buses: weakref.WeakSet[ZenohBus] = weakref.WeakSet()
+
+
+@atexit.register
+def _close_open_buses() -> None:
+    # A Zenoh session left open at interpreter exit can hang the process.
+    for bus in list(_open_buses):
+        bus.shutdown()
+
+
+def rendezvous_port(channel: str) -> int:
+    """The loopback port every bus of `channel` meets on when none is given."""
+    return PORT_BASE + zlib.crc32(channel.encode()) % PORT_SPAN
+
+
+def frames_key(channel: str) -> str:
+    return f"can/{channel}/frames"
+
+
+def encode_frame(msg: can.Message, timestamp: float) -> bytes:
+    flags = (
+        (_EXTENDED if msg.is_extended_id else 0)
+        | (_REMOTE if msg.is_remote_frame else 0)
+        | (_ERROR if msg.is_error_frame else 0)
+        | (_FD if msg.is_fd else 0)
+        | (_BRS if msg.bitrate_switch else 0)
+        | (_ESI if msg.error_state_indicator else 0)
+    )
+    data = bytes(msg.data or b"")
+    return _FRAME.pack(timestamp, msg.arbitration_id, flags, msg.dlc, len(data)) + data
+
+
+def decode_sample(payload: bytes, channel: str) -> tuple[int, int, list[can.Message]]:
+    """(sender, seq of the first frame, frames) of one sample; ValueError if malformed."""
+    if len(payload) < _HEADER.size:
+        raise ValueError("short sample")
+    version, sender, seq = _HEADER.unpack_from(payload)
+    if version != _VERSION:
+        raise ValueError(f"wire version {version}")
+    msgs = []
+    off, end = _HEADER.size, len(payload)
+    while off < end:
+        if end - off < _FRAME.size:
+            raise ValueError("truncated frame header")
+        ts, arb, flags, dlc, length = _FRAME.unpack_from(payload, off)
+        off += _FRAME.size
+        if end - off < length:
+            raise ValueError("truncated frame data")
+        msgs.append(
+            can.Message(
+                timestamp=ts,
+                arbitration_id=arb,
+                is_extended_id=bool(flags & _EXTENDED),
+                is_remote_frame=bool(flags & _REMOTE),
+                is_error_frame=bool(flags & _ERROR),
+                is_fd=bool(flags & _FD),
+                bitrate_switch=bool(flags & _BRS),
+                error_state_indicator=bool(flags & _ESI),
+                dlc=dlc,
+                data=payload[off : off + length],
+                channel=channel,
+            )
+        )
+        off += length
+    return sender, seq, msgs
+
+
+def _copy(msg: can.Message, timestamp: float, channel: str) -> can.Message:
+    """`msg` as this bus's own receive path shows it back (`is_rx=False`)."""
+    return can.Message(
+        timestamp=timestamp,
+        arbitration_id=msg.arbitration_id,
+        is_extended_id=msg.is_extended_id,
+        is_remote_frame=msg.is_remote_frame,
+        is_error_frame=msg.is_error_frame,
+        is_fd=msg.is_fd,
+        bitrate_switch=msg.bitrate_switch,
+        error_state_indicator=msg.error_state_indicator,
+        dlc=msg.dlc,
+        data=msg.data,
+        channel=channel,
+        is_rx=False,
+    )
+
+
+def _endpoints(value: str | list[str] | None) -> list[str]:
+    if value is None:
+        return []
+    return [value] if isinstance(value, str) else list(value)
+
+
+class ZenohBus(can.BusABC):
+    """A CAN bus shared by every `ZenohBus` of the same channel on one Zenoh network.
+
+    :param channel: bus name; frames travel on `can/<channel>/frames`.
+    :param port: loopback rendezvous port (default: derived from the channel name).
+    :param listen: Zenoh endpoints to listen on (e.g. `tcp/0.0.0.0:7448` for other hosts to
+        connect to); with `connect` or `zenoh_config` it replaces the rendezvous.
+    :param connect: Zenoh endpoints to connect to (e.g. `tcp/10.0.0.5:7448`).
+    :param zenoh_config: a Zenoh config file path or JSON5 text, used as is except that
+        multicast scouting stays off unless the config sets it.
+    :param receive_own_messages: also receive the frames this bus sends (as `is_rx=False`).
+    :param preserve_timestamps: send each frame with its own `timestamp` (robot time, say)
+        instead of the wall-clock time of sending.
+    :param rx_queue_size: frames kept unread before the oldest are dropped (counted in
+        `rx_overruns`, like a controller's RX overrun); 0 keeps all.
+    :param join_timeout: seconds a connecting bus waits for another bus to be reachable.
+    """
+
+    def __init__(
+        self,
+        channel: str | None = None,
+        can_filters: can.typechecking.CanFilters | None = None,
+        *,
+        port: int | None = None,
+        listen: str | list[str] | None = None,
+        connect: str | list[str] | None = None,
+        zenoh_config: str | None = None,
+        receive_own_messages: bool = False,
+        preserve_timestamps: bool = False,
+        rx_queue_size: int = 100_000,
+        join_timeout: float = 2.0,
+        **kwargs: Any,
+    ):
+        channel = "can0" if channel is None else str(channel)
+        if not channel or any(c in channel for c in "*$?#"):
+            raise can.CanInitializationError(f"zenoh: channel {channel!r} must be a non-empty Zenoh key chunk")
+        super().__init__(channel, can_filters=can_filters, **kwargs)
+        self.channel = channel
+        self.receive_own_messages = receive_own_messages
+        self.preserve_timestamps = preserve_timestamps
+        self._can_protocol = can.CanProtocol.CAN_FD
+        self._rx: queue.SimpleQueue[can.Message] = queue.SimpleQueue()
+        self._rx_limit = rx_queue_size
+        self._sender = int.from_bytes(os.urandom(4), "little")
+        self._seq = 0
+        self._tx_lock = threading.Lock()
+        self._expected: dict[int, int] = {}
+        self.frames_lost = 0
+        self.rx_overruns = 0
+        self.malformed = 0
+
+        try:
+            self._session = self._open_session(port, listen, connect, zenoh_config)
+        except BaseException:
+            self._is_shutdown = True  # nothing to shut down; keeps BusABC.__del__ quiet
+            raise
+        try:
+            key = frames_key(channel)
+            self._sub = self._session.declare_subscriber(key, zenoh.handlers.Callback(self._on_sample, indirect=False))
+            # Remote destinations only: this bus delivers its own frames itself when asked to.
+            self._pub = self._session.declare_publisher(
+                key,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                priority=zenoh.Priority.REAL_TIME,
+                express=True,
+                reliability=zenoh.Reliability.RELIABLE,
+                allowed_destination=zenoh.Locality.REMOTE,
+            )
+            if self._joining:
+                self._wait_for_peer(join_timeout)
+        except BaseException:
+            self._is_shutdown = True
+            self._session.close()
+            raise
+        _open_buses.add(self)
+
+    def _open_session(self, port: int | None, listen: Any, connect: Any, zenoh_config: str | None) -> zenoh.Session:
+        self._rendezvous = None
+        if zenoh_config is not None:
+            conf = self._load_config(zenoh_config)
+            self.channel_info = f"Zenoh CAN bus {self.channel} ({zenoh_config})"
+            self._joining = bool(json.loads(conf.get_json("connect/endpoints") or "[]"))
+            return self._zopen(conf)
+        if listen is not None or connect is not None:
+            cfg = ZenohConfig(listen=_endpoints(listen), connect=_endpoints(connect), extra=_SESSION_EXTRA)
+            self.channel_info = f"Zenoh CAN bus {self.channel} (listen {cfg.listen}, connect {cfg.connect})"
+            self._joining = bool(cfg.connect)
+            return self._zopen(to_zenoh_config(cfg))
+        self._rendezvous = port if port is not None else rendezvous_port(self.channel)
+        here = f"tcp/127.0.0.1:{self._rendezvous}"
+        self.channel_info = f"Zenoh CAN bus {self.channel} (loopback {here})"
+        try:
+            session = zenoh.open(to_zenoh_config(ZenohConfig(listen=[here], extra=_SESSION_EXTRA)))
+            self._joining = False
+            return session
+        except zenoh.ZError:
+            # Someone holds the port: normally the channel's first bus, which we join.
+            self._joining = True
+            cfg = ZenohConfig(listen=["tcp/127.0.0.1:0"], connect=[here], extra=_SESSION_EXTRA)
+            return self._zopen(to_zenoh_config(cfg))
+
+    def _zopen(self, conf: zenoh.Config) -> zenoh.Session:
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError as e:
+            raise can.CanInitializationError(f"zenoh: cannot open a session for {self.channel_info}: {e}") from e
+
+    @staticmethod
+    def _load_config(spec: str) -> zenoh.Config:
+        try:
+            conf = zenoh.Config.from_file(spec) if Path(spec).is_file() else zenoh.Config.from_json5(spec)
+        except zenoh.ZError as e:
+            raise can.CanInitializationError(f"zenoh: zenoh_config {spec!r}: {e}") from e
+        if json.loads(conf.get_json("scouting/multicast/enabled")) is None:
+            conf.insert_json5("scouting/multicast/enabled", "false")
+        return conf
+
+    def _wait_for_peer(self, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while not self._pub.matching_status.matching:
+            if time.monotonic() > deadline:
+                if self._rendezvous is not None and not self._session.info.peers_zid():
+                    raise can.CanInitializationError(
+                        f"zenoh: channel {self.channel}: port {self._rendezvous} on 127.0.0.1 is taken but no "
+                        "Zenoh bus answers there; pass port=... or listen/connect endpoints"
+                    )
+                return  # a peer without buses yet (or a remote host still starting): frames flow once it has one
+            time.sleep(0.005)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # Runs on a Zenoh thread: decode and queue, nothing more.
+        try:
+            sender, seq, msgs = decode_sample(sample.payload.to_bytes(), self.channel)
+        except ValueError:
+            self.malformed += 1
+            return
+        expected = self._expected.get(sender)
+        if expected is not None and seq != expected:
+            self.frames_lost += (seq - expected) % (1 << 32)
+        self._expected[sender] = (seq + len(msgs)) % (1 << 32)
+        for msg in msgs:
+            self._enqueue(msg)
+
+    def _enqueue(self, msg: can.Message) -> None:
+        if self._rx_limit and self._rx.qsize() >= self._rx_limit:
+            with contextlib.suppress(queue.Empty):
+                self._rx.get_nowait()
+                self.rx_overruns += 1
+        self._rx.put(msg)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        try:
+            return self._rx.get(timeout=timeout), False
+        except queue.Empty:
+            return None, False
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Publish one frame, express. BLOCK congestion control: waits while the network is congested."""
+        self.send_many((msg,))
+
+    def send_many(self, msgs: Iterable[can.Message]) -> None:
+        """Publish frames in order as few samples (one per `MAX_BATCH` frames).
+
+        What a sender with a burst in hand (a card rack's tick) calls instead of a loop of
+        `send`: receivers get the same frames, at a fraction of the cost per frame.
+        """
+        if self._is_shutdown:
+            raise can.CanOperationError("zenoh: send on a bus that is shut down")
+        now = time.time()
+        stamped = [(m, m.timestamp if self.preserve_timestamps else now) for m in msgs]
+        for i in range(0, len(stamped), MAX_BATCH):
+            chunk = stamped[i : i + MAX_BATCH]
+            frames = b"".join(encode_frame(m, t) for m, t in chunk)
+            with self._tx_lock:
+                self._pub.put(_HEADER.pack(_VERSION, self._sender, self._seq) + frames)
+                self._seq = (self._seq + len(chunk)) % (1 << 32)
+        if self.receive_own_messages:
+            for m, t in stamped:
+                self._enqueue(_copy(m, t, self.channel))
+
+    def shutdown(self) -> None:
+        if self._is_shutdown:
+            return
+        super().shutdown()
+        _open_buses.discard(self)
+        with contextlib.suppress(zenoh.ZError):
+            self._sub.undeclare()
+            self._pub.undeclare()
+        self._session.close()
