@@ -198,6 +198,18 @@ def save_heldouts(cfg: ExperimentConfig, experiment_path: str | Path, heldouts: 
     return paths
 
 
+def write_heldouts(
+    cfg: ExperimentConfig,
+    experiment_path: str | Path,
+    envs: Mapping[str, Environment],
+    progress: Callable[[str], None] | None = None,
+) -> list[Path]:
+    """`confsm heldout EXPERIMENT.yaml`: build every task's held-out set on `envs` and save it beside the
+    experiment file. The babbling takes its seeds from `evaluation.seed`, not from the experiment's
+    seed; on the planar arm (noise-free by default) the environments' own seed does not matter."""
+    return save_heldouts(cfg, experiment_path, build_heldouts(cfg, envs, progress))
+
+
 # --- settling (a state moved by another task's fixed-goal controller) -------------------------
 def settlers(cfg: ExperimentConfig) -> dict[str, str]:
     """{task: the task that settles its state}: a joint-angle state whose joints another task with a

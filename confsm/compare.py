@@ -1,0 +1,539 @@
+"""`confsm compare EXPERIMENT.yaml --arms passive,literal,... --seeds N --out DIR`: arms x seeds, then the evidence.
+
+An arm is a named variant of the experiment: a set of exploration overrides applied to every task
+(`ARMS`), or another experiment file. Each arm x seed is a separate process,
+`python -m confsm.cli run EXPERIMENT --out DIR/runs/<arm>/seed_<N> --set seed=N --set ...`, run `jobs`
+at a time (default 2: both cores); a finished run is kept, a partial one resumed. Arms that share
+a seed share the network initialisation and the environment's seed, so seeds pair the arms.
+
+Then, per task, into DIR:
+- `curves_<task>_<metric>.png`: learning curves, mean and spread (min-max band and +-1 sd) over
+  seeds against the number of samples (exploration steps), for each held-out metric;
+- samples to threshold: the samples each arm's mean curve needs to reach the reference arm's
+  (passive's) final mean reaching error, linearly interpolated between evaluations, and the
+  ratio reference / arm; also per seed;
+- a paired test at a fixed budget (the last epoch, or `--budget-epoch`): over seeds, the
+  difference reference - arm of the final reaching error (and prediction error, coverage),
+  with an exact sign-flip permutation test (all 2^n sign patterns; with n seeds the smallest
+  two-sided p is 2 / 2^n, 0.0625 for 5 seeds);
+- `compare.md` and `compare.json`, and a side-by-side report of each arm's first seed (`report/`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+# Exploration overrides per arm (applied to every task). `literal` is the paper's James rule as
+# written; the least-confident arms are what its next sentence describes, without and with the
+# three fixes measured on the prototype (SPEC.md), together and one at a time.
+_OFF = {"score_only_u_space": False, "skip_clipped": False, "give_up_after_clipped": 0}
+_LEAST = {"mode": "active", "goal": "least_confident_neighbour"}
+ARMS: dict[str, dict[str, Any]] = {
+    "passive": {"mode": "passive"},
+    "random": {"mode": "passive"},
+    "active": {"mode": "active"},
+    "literal": {"mode": "active", "goal": "most_confident_neighbour", **_OFF},
+    "least_confident": {**_LEAST, **_OFF},
+    "least_confident_fixed": {**_LEAST, "score_only_u_space": True, "skip_clipped": True, "give_up_after_clipped": 2},
+    "least_confident_u_only": {**_LEAST, **_OFF, "score_only_u_space": True},
+    "least_confident_skip_clipped": {**_LEAST, **_OFF, "skip_clipped": True},
+    "least_confident_give_up": {**_LEAST, **_OFF, "give_up_after_clipped": 2},
+}
+
+# (key, title, lower is better)
+METRICS = [
+    ("heldout_reach_error", "held-out reaching error", True),
+    ("heldout_reach_success", "reaching success rate", False),
+    ("heldout_prediction_error", "held-out prediction error", True),
+    ("heldout_coverage", "coverage (reachable cells visited)", False),
+    ("heldout_confidence_coverage", "confidence coverage (reachable cells, C > 0.5)", False),
+    ("control_confidence", "mean control confidence (map)", False),
+    ("s_space_share", "S-space share of the epoch's steps", False),
+]
+TESTED = ["heldout_reach_error", "heldout_prediction_error", "heldout_coverage"]
+
+
+@dataclass
+class Arm:
+    """A named variant: `experiment` with `overrides` (`--set` items)."""
+
+    name: str
+    experiment: Path
+    overrides: list[str] = field(default_factory=list)
+
+
+def parse_arms(spec: str, experiment: str | Path) -> list[Arm]:
+    """`passive,literal,configs/experiments/james_least_confident.yaml`: names from `ARMS` apply their
+    overrides to every task of `experiment`; a path to a YAML file is an arm of its own (named by its stem)."""
+    from confsm.config import load_experiment
+
+    experiment = Path(experiment)
+    tasks = list(load_experiment(experiment).tasks)
+    arms = []
+    for item in (x.strip() for x in spec.split(",") if x.strip()):
+        if item in ARMS:
+            sets = [f"tasks.{t}.exploration.{k}={json.dumps(v)}" for t in tasks for k, v in ARMS[item].items()]
+            arms.append(Arm(item, experiment, sets))
+        elif item.endswith((".yaml", ".yml")) and Path(item).exists():
+            arms.append(Arm(Path(item).stem, Path(item)))
+        else:
+            raise ValueError(f"arm {item!r}: not one of {sorted(ARMS)} nor an experiment YAML file")
+    if len({a.name for a in arms}) < len(arms):
+        raise ValueError(f"arms named twice in {spec!r}")
+    return arms
+
+
+@dataclass
+class RunSpec:
+    """One arm x seed: `confsm run experiment --out out --set seed=N --set ...`."""
+
+    arm: str
+    seed: int
+    experiment: Path
+    overrides: list[str]
+    out: Path
+    log: Path
+
+    def config(self):
+        from confsm.config import load_experiment
+
+        return load_experiment(self.experiment, [f"seed={self.seed}", *self.overrides])
+
+    def state(self) -> str:
+        """ "done" (metrics up to the last epoch), "partial" (a checkpoint to resume from) or "new"."""
+        from confsm.store import latest_checkpoint
+
+        m = self.out / "metrics.jsonl"
+        if m.exists():
+            lines = [json.loads(x) for x in m.read_text().splitlines() if x.strip()]
+            if lines and lines[-1]["epoch"] >= self.config().epochs:
+                return "done"
+        return "partial" if latest_checkpoint(self.out / "checkpoints") else "new"
+
+
+class CliRunner:
+    """The real path: each run and each held-out build is a `python -m confsm.cli` subprocess."""
+
+    parallel = ThreadPoolExecutor  # the work is in the subprocesses
+
+    def __init__(self, timeout: float | None = None):
+        self.timeout = timeout
+
+    def _call(self, args: list[str], log: Path) -> None:
+        log.parent.mkdir(parents=True, exist_ok=True)
+        cmd = [sys.executable, "-m", "confsm.cli", *args]
+        with open(log, "ab") as f:
+            f.write(("$ " + " ".join(cmd) + "\n").encode())
+            f.flush()
+            proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+            try:
+                rc = proc.wait(self.timeout)
+            except subprocess.TimeoutExpired:
+                rc = None
+            finally:
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+        if rc != 0:
+            tail = log.read_text(errors="replace").splitlines()[-15:]
+            why = "timed out" if rc is None else f"exit status {rc}"
+            raise RuntimeError(f"{' '.join(cmd)}: {why}; {log}:\n" + "\n".join(tail))
+
+    def heldout(self, experiment: Path, overrides: list[str], log: Path) -> None:
+        self._call(["heldout", str(experiment), *[a for o in overrides for a in ("--set", o)]], log)
+
+    def run(self, spec: RunSpec) -> None:
+        args = ["run", str(spec.experiment), "--out", str(spec.out), "--set", f"seed={spec.seed}"]
+        args += [a for o in spec.overrides for a in ("--set", o)]
+        if spec.state() == "partial":
+            args.append("--resume")
+        self._call(args, spec.log)
+
+
+class InProcessRunner:
+    """Planar experiments only, without the CLI: held-out sets and runs in worker processes (development, tests)."""
+
+    parallel = staticmethod(lambda n: ProcessPoolExecutor(n, mp_context=get_context("spawn")))
+
+    @staticmethod
+    def heldout(experiment: Path, overrides: list[str], log: Path) -> None:
+        from confsm.config import load_experiment
+        from confsm.metrics import write_heldouts
+        from confsm.planar import make_planar_envs
+
+        cfg = load_experiment(experiment, overrides)
+        if cfg.environment != "planar":
+            raise ValueError(f"{experiment}: the in-process runner runs planar experiments only")
+        write_heldouts(cfg, experiment, make_planar_envs(cfg))
+
+    @staticmethod
+    def run(spec: RunSpec) -> None:
+        from confsm.experiment import run_experiment
+        from confsm.metrics import load_heldouts, make_evaluators
+        from confsm.planar import make_planar_envs
+
+        cfg = spec.config()
+        if cfg.environment != "planar":
+            raise ValueError(f"{spec.experiment}: the in-process runner runs planar experiments only")
+        envs = make_planar_envs(cfg)
+        evaluators = make_evaluators(cfg, load_heldouts(cfg, spec.experiment), envs, spec.out)
+        run_experiment(cfg, envs, spec.out, resume=spec.state() == "partial", progress=False, evaluators=evaluators)
+
+
+Runner = CliRunner | InProcessRunner
+
+
+def _run_one(runner, spec: RunSpec) -> tuple[str, int, str]:
+    if spec.state() == "done":
+        return spec.arm, spec.seed, "kept"
+    runner.run(spec)
+    return spec.arm, spec.seed, "ran"
+
+
+# --- statistics -------------------------------------------------------------------------------
+def sign_flip_test(d: Sequence[float], max_exact: int = 20, draws: int = 200_000, seed: int = 0) -> dict[str, Any]:
+    """Paired permutation test of mean(d) = 0 by flipping the signs of the differences `d`.
+
+    Exact (all 2^n patterns) for n <= `max_exact`, else `draws` random patterns. Returns the mean,
+    the two-sided p, the one-sided p for mean(d) > 0 and the smallest two-sided p n pairs allow.
+    """
+    d = np.asarray([x for x in d if x is not None and not math.isnan(x)], float)
+    n = len(d)
+    if n == 0:
+        return {"n": 0, "mean": None, "p_two_sided": None, "p_greater": None, "p_min": None, "exact": True}
+    exact = n <= max_exact
+    if exact:
+        signs = ((np.arange(2**n)[:, None] >> np.arange(n)) & 1) * 2.0 - 1.0
+    else:
+        signs = np.random.default_rng(seed).choice([-1.0, 1.0], size=(draws, n))
+    means = signs @ d / n
+    obs = d.mean()
+    eps = 1e-12 * max(1.0, abs(obs))
+    return {
+        "n": n,
+        "mean": float(obs),
+        "p_two_sided": float(np.mean(np.abs(means) >= abs(obs) - eps)),
+        "p_greater": float(np.mean(means >= obs - eps)),
+        "p_min": float(2.0 / 2**n) if exact else None,
+        "exact": exact,
+    }
+
+
+def samples_to_threshold(x: np.ndarray, y: np.ndarray, threshold: float) -> float | None:
+    """The first sample count where the curve `y(x)` comes down to `threshold`, linearly interpolated."""
+    ok = np.flatnonzero(np.asarray(y) <= threshold)
+    if not len(ok):
+        return None
+    i = int(ok[0])
+    if i == 0 or y[i] == y[i - 1]:
+        return float(x[i])
+    return float(x[i - 1] + (y[i - 1] - threshold) * (x[i] - x[i - 1]) / (y[i - 1] - y[i]))
+
+
+def _curve(metrics: list[dict], task: str, key: str) -> dict[int, tuple[float, float]]:
+    """{epoch: (samples, value)} where `key` was measured."""
+    out = {}
+    for m in metrics:
+        t = m["tasks"][task]
+        v = t["s_space_steps"] / t["epoch_steps"] if key == "s_space_share" and t.get("epoch_steps") else t.get(key)
+        if v is not None:
+            out[m["epoch"]] = (float(t["samples"]), float(v))
+    return out
+
+
+def aggregate(runs: Mapping[int, list[dict]], task: str, key: str) -> dict[str, list[float]] | None:
+    """Mean, sd, min and max over seeds at each epoch measured in every seed."""
+    curves = [_curve(m, task, key) for m in runs.values()]
+    epochs = sorted(set.intersection(*(set(c) for c in curves))) if curves else []
+    if not epochs:
+        return None
+    v = np.array([[c[e][1] for e in epochs] for c in curves])
+    x = np.array([[c[e][0] for e in epochs] for c in curves]).mean(0)
+    return {
+        "epochs": epochs,
+        "samples": x.tolist(),
+        "mean": v.mean(0).tolist(),
+        "sd": v.std(0, ddof=1).tolist() if len(v) > 1 else [0.0] * len(epochs),
+        "min": v.min(0).tolist(),
+        "max": v.max(0).tolist(),
+        "per_seed": v.tolist(),
+    }
+
+
+# --- the comparison ---------------------------------------------------------------------------
+def compare(
+    experiment: str | Path,
+    arms: Sequence[Arm],
+    seeds: Sequence[int],
+    out: str | Path,
+    runner: Runner | None = None,
+    jobs: int = 2,
+    extra: Sequence[str] = (),
+    reference: str | None = None,
+    budget_epoch: int | None = None,
+    progress: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """Run (or keep) every arm x seed, then write the curves, samples-to-threshold, tests and compare.md."""
+    from confsm.config import load_experiment
+    from confsm.metrics import heldout_path
+
+    runner = runner or CliRunner()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    extra = list(extra)
+    names = [a.name for a in arms]
+    ref = reference or next((n for n in ("passive", "random") if n in names), names[0])
+    if ref not in names:
+        raise ValueError(f"reference arm {ref!r} is not among the arms {names}")
+    specs = [
+        RunSpec(
+            a.name,
+            s,
+            a.experiment,
+            [*a.overrides, *extra],
+            out / "runs" / a.name / f"seed_{s}",
+            out / "logs" / f"{a.name}_seed_{s}.log",
+        )  # fmt: skip
+        for a in arms
+        for s in seeds
+    ]
+    # Held-out sets first, once per file (every arm of one robot shares them).
+    for exp in dict.fromkeys(a.experiment for a in arms):
+        cfg = load_experiment(exp, extra)
+        missing = [t for t in cfg.tasks if not heldout_path(cfg, exp, t).exists()]
+        if missing:
+            progress(f"building the held-out sets of {exp} ({', '.join(missing)})")
+            runner.heldout(exp, extra, out / "logs" / f"heldout_{Path(exp).stem}.log")
+    progress(f"{len(specs)} runs ({len(arms)} arms x {len(seeds)} seeds), {jobs} at a time")
+    with runner.parallel(jobs) as pool:
+        for arm, seed, what in (f.result() for f in [pool.submit(_run_one, runner, s) for s in specs]):
+            progress(f"{arm} seed {seed}: {what}")
+    results = analyse(specs, ref, budget_epoch)
+    write_outputs(results, specs, out)
+    return results
+
+
+def _metrics(spec: RunSpec) -> list[dict]:
+    return [json.loads(x) for x in (spec.out / "metrics.jsonl").read_text().splitlines() if x.strip()]
+
+
+def analyse(specs: Sequence[RunSpec], ref: str, budget_epoch: int | None = None) -> dict[str, Any]:
+    """Curves, samples to the reference's final reaching error, and paired tests, per task."""
+    by_arm: dict[str, dict[int, list[dict]]] = {}
+    for s in specs:
+        by_arm.setdefault(s.arm, {})[s.seed] = _metrics(s)
+    tasks = list(next(iter(by_arm[ref].values()))[0]["tasks"])
+    res: dict[str, Any] = {"reference": ref, "arms": list(by_arm), "tasks": {}}
+    for task in tasks:
+        curves = {k: {a: aggregate(runs, task, k) for a, runs in by_arm.items()} for k, _, _ in METRICS}
+        r = curves["heldout_reach_error"].get(ref)
+        tr: dict[str, Any] = {"curves": curves}
+        if r is not None:
+            threshold = r["mean"][-1]
+            need = {}
+            for a, c in curves["heldout_reach_error"].items():
+                if c is None:
+                    continue
+                x, per = np.array(c["samples"]), np.array(c["per_seed"])
+                need[a] = {
+                    "mean_curve": samples_to_threshold(x, np.array(c["mean"]), threshold),
+                    "per_seed": [samples_to_threshold(x, row, threshold) for row in per],
+                }
+            n_ref = need[ref]["mean_curve"]
+            for v in need.values():
+                v["ratio_reference_over_arm"] = n_ref / v["mean_curve"] if n_ref and v["mean_curve"] else None
+            tr["threshold"] = threshold
+            tr["samples_to_threshold"] = need
+        tests: dict[str, Any] = {}
+        for key in TESTED:
+            ref_runs = by_arm[ref]
+            for a, runs in by_arm.items():
+                if a == ref:
+                    continue
+                pairs = []
+                for seed in sorted(set(ref_runs) & set(runs)):
+                    cr, ca = _curve(ref_runs[seed], task, key), _curve(runs[seed], task, key)
+                    common = sorted(set(cr) & set(ca))
+                    if budget_epoch is not None:
+                        common = [e for e in common if e <= budget_epoch]
+                    if common:
+                        e = common[-1]
+                        pairs.append((seed, e, cr[e][0], cr[e][1], ca[e][1]))
+                if not pairs:
+                    continue
+                lower = next(lb for k, _, lb in METRICS if k == key)
+                # d > 0 means the arm did better than the reference.
+                d = [(r_ - a_) if lower else (a_ - r_) for _, _, _, r_, a_ in pairs]
+                t = sign_flip_test(d)
+                t.update(
+                    budget_epoch=pairs[0][1],
+                    budget_samples=pairs[0][2],
+                    reference_mean=float(np.mean([p[3] for p in pairs])),
+                    arm_mean=float(np.mean([p[4] for p in pairs])),
+                    seeds=[p[0] for p in pairs],
+                )
+                tests.setdefault(key, {})[a] = t
+        tr["tests"] = tests
+        res["tasks"][task] = tr
+    return res
+
+
+def _plot_curves(res: dict, out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for task, tr in res["tasks"].items():
+        for key, title, lower in METRICS:
+            cs = {a: c for a, c in tr["curves"][key].items() if c is not None}
+            if not cs:
+                continue
+            fig, ax = plt.subplots(figsize=(5.2, 3.4))
+            for a, c in cs.items():
+                x, m, sd = np.array(c["samples"]), np.array(c["mean"]), np.array(c["sd"])
+                (line,) = ax.plot(x, m, "-o", ms=3, label=f"{a} (n={len(c['per_seed'])})")
+                ax.fill_between(x, c["min"], c["max"], color=line.get_color(), alpha=0.12, lw=0)
+                ax.fill_between(x, m - sd, m + sd, color=line.get_color(), alpha=0.22, lw=0)
+            if key == "heldout_reach_error" and "threshold" in tr:
+                ax.axhline(tr["threshold"], color="k", ls=":", lw=1, label=f"{res['reference']} final")
+            if lower:
+                ax.set_yscale("log")
+            ax.set_xlabel("samples (exploration steps)")
+            ax.set_title(f"{task}: {title}\nmean over seeds, bands: +-1 sd and min-max", fontsize=9)
+            ax.legend(fontsize=7)
+            fig.tight_layout()
+            p = out / f"curves_{task}_{key}.png"
+            fig.savefig(p, dpi=110)
+            plt.close(fig)
+            paths.append(p)
+    return paths
+
+
+def _f(v, digits=3) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "–"
+    return f"{v:.{digits}g}"
+
+
+def write_outputs(res: dict, specs: Sequence[RunSpec], out: Path) -> None:
+    from confsm.report import write_report
+
+    figs = _plot_curves(res, out)
+    first = {}
+    for s in specs:
+        first.setdefault(s.arm, s.out)
+    report = write_report(list(first.values()), out / "report", list(first))
+    ref = res["reference"]
+    seeds = sorted({s.seed for s in specs})
+    md = [
+        "# confsm compare",
+        "",
+        f"Arms: {', '.join(res['arms'])}; seeds {seeds}; reference arm `{ref}`.",
+        "",
+        "| arm | experiment | overrides |",
+        "|---|---|---|",
+    ]
+    for a in res["arms"]:
+        s = next(x for x in specs if x.arm == a)
+        md.append(f"| {a} | `{s.experiment}` | {' '.join(f'`{o}`' for o in s.overrides) or '–'} |")
+    for task, tr in res["tasks"].items():
+        md += ["", f"## Task `{task}`", "", "Final epoch, mean ± sd over seeds:", ""]
+        md += ["| arm | " + " | ".join(t for k, t, _ in METRICS) + " |", "|---|" + "---|" * len(METRICS)]
+        for a in res["arms"]:
+            cells = []
+            for k, _, _ in METRICS:
+                c = tr["curves"][k].get(a)
+                cells.append("–" if c is None else f"{_f(c['mean'][-1])} ± {_f(c['sd'][-1], 2)}")
+            md.append(f"| {a} | " + " | ".join(cells) + " |")
+        if "threshold" in tr:
+            md += [
+                "",
+                f"Samples to reach `{ref}`'s final mean reaching error ({_f(tr['threshold'])}), on the mean curve "
+                "(interpolated between evaluations) and per seed (– = not reached):",
+                "",
+                f"| arm | samples (mean curve) | ratio {ref} / arm | per seed |",
+                "|---|---|---|---|",
+            ]
+            for a, v in tr["samples_to_threshold"].items():
+                per = ", ".join(_f(x, 4) for x in v["per_seed"])
+                md.append(f"| {a} | {_f(v['mean_curve'], 4)} | {_f(v['ratio_reference_over_arm'])} | {per} |")
+        if tr["tests"]:
+            md += [
+                "",
+                f"Paired sign-flip test at a fixed budget, difference {ref} - arm per seed (positive: the arm "
+                "is better; for coverage arm - reference):",
+                "",
+                f"| metric | arm | budget (epoch, samples) | {ref} mean | arm mean | mean difference | "
+                "p two-sided | p one-sided (arm better) | n | smallest p possible |",
+                "|---|---|---|---|---|---|---|---|---|---|",
+            ]
+            for key, per_arm in tr["tests"].items():
+                for a, t in per_arm.items():
+                    md.append(
+                        f"| {key} | {a} | {t['budget_epoch']}, {t['budget_samples']:.0f} | {_f(t['reference_mean'])} | "
+                        f"{_f(t['arm_mean'])} | {_f(t['mean'])} | {_f(t['p_two_sided'])} | {_f(t['p_greater'])} | "
+                        f"{t['n']} | {_f(t['p_min'])} |"
+                    )
+        md += ["", "Learning curves:", ""]
+        md += [f"![{p.stem}]({p.name})" for p in figs if p.name.startswith(f"curves_{task}_")]
+    md += ["", f"Side-by-side report of each arm's first seed: [{report.relative_to(out)}]({report.relative_to(out)})"]
+    (out / "compare.md").write_text("\n".join(md) + "\n")
+    (out / "compare.json").write_text(json.dumps(res, indent=1))
+
+
+# --- command line -----------------------------------------------------------------------------
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("experiment", help="experiment YAML the named arms modify")
+    p.add_argument(
+        "--arms",
+        default="passive,literal,least_confident_fixed",
+        help=f"comma-separated arms: names ({', '.join(ARMS)}) or experiment YAML files",
+    )
+    p.add_argument("--seeds", type=int, default=5, help="number of seeds per arm (default 5)")
+    p.add_argument("--first-seed", type=int, default=0, help="seeds are first-seed .. first-seed + seeds - 1")
+    p.add_argument("--out", required=True, help="comparison folder (runs/, logs/, compare.md, compare.json)")
+    p.add_argument("--jobs", type=int, default=2, help="runs at a time (default 2)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override for every arm")
+    p.add_argument("--reference", help="arm whose final reaching error is the threshold (default passive/random)")
+    p.add_argument("--budget-epoch", type=int, help="epoch of the paired test (default: the last)")
+    p.add_argument("--timeout", type=float, help="wall seconds per run before it is killed")
+    p.add_argument(
+        "--in-process", action="store_true", help="planar experiments only: run without the confsm CLI (development)"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    arms = parse_arms(args.arms, args.experiment)
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    runner = InProcessRunner() if args.in_process else CliRunner(args.timeout)
+    res = compare(
+        args.experiment, arms, seeds, args.out, runner, args.jobs, args.set, args.reference, args.budget_epoch
+    )
+    print(f"confsm compare: {Path(args.out) / 'compare.md'}", flush=True)
+    for task, tr in res["tasks"].items():
+        for a, v in tr.get("samples_to_threshold", {}).items():
+            print(
+                f"  {task} {a}: samples to threshold {_f(v['mean_curve'], 4)}, "
+                f"ratio {_f(v['ratio_reference_over_arm'])}"
+            )
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="confsm compare", description=__doc__.splitlines()[0])
+    add_arguments(p)
+    return run(p.parse_args(argv))

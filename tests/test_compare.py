@@ -1,0 +1,154 @@
+"""`confsm compare`: exact sign-flip test, threshold interpolation, arms, and a tiny planar comparison end to end."""
+
+import itertools
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from confsm.compare import (
+    ARMS,
+    CliRunner,
+    InProcessRunner,
+    RunSpec,
+    aggregate,
+    compare,
+    parse_arms,
+    samples_to_threshold,
+    sign_flip_test,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+PLANAR = ROOT / "configs/experiments/planar_active.yaml"
+TINY = ["epochs=3", "steps_per_epoch=10", "iterations=100"]
+
+
+def test_sign_flip_test_on_known_cases():
+    t = sign_flip_test([1.0, 2.0, 3.0])  # every flip lowers the mean: 2 of 8 patterns as extreme
+    assert t["p_two_sided"] == 0.25 and t["p_greater"] == 0.125 and t["p_min"] == 0.25 and t["exact"]
+    assert sign_flip_test([1.0, -1.0])["p_two_sided"] == 1.0
+    assert sign_flip_test([0.0, 0.0, 0.0])["p_two_sided"] == 1.0
+    assert sign_flip_test([5.0] * 5)["p_two_sided"] == pytest.approx(2 / 32)
+    assert sign_flip_test([None, float("nan"), 2.0])["n"] == 1
+
+
+def test_sign_flip_test_matches_brute_force():
+    d = np.random.default_rng(3).normal(0.4, 1.0, 7)
+    means = [np.mean(np.array(s) * d) for s in itertools.product([-1, 1], repeat=7)]
+    expect = np.mean(np.abs(means) >= abs(d.mean()) - 1e-12)
+    assert sign_flip_test(d)["p_two_sided"] == pytest.approx(expect)
+    many = sign_flip_test(np.full(22, 1.0))  # beyond max_exact: random patterns
+    assert not many["exact"] and many["p_two_sided"] < 1e-4 and many["p_min"] is None
+
+
+def test_samples_to_threshold_interpolates():
+    x, y = np.array([0.0, 10.0, 20.0]), np.array([10.0, 6.0, 2.0])
+    assert samples_to_threshold(x, y, 4.0) == pytest.approx(15.0)
+    assert samples_to_threshold(x, y, 12.0) == 0.0
+    assert samples_to_threshold(x, y, 1.0) is None
+    assert samples_to_threshold(x, np.array([10.0, 3.0, 8.0]), 5.0) == pytest.approx(10 * 5 / 7)
+
+
+def test_aggregate_over_seeds():
+    def run(values):
+        return [
+            {
+                "epoch": e,
+                "tasks": {"t": {"samples": 10 * e, "heldout_reach_error": v, "s_space_steps": e, "epoch_steps": 10}},
+            }  # fmt: skip
+            for e, v in enumerate(values)
+        ]
+
+    a = aggregate({0: run([4.0, 2.0, None]), 1: run([6.0, 4.0, 1.0])}, "t", "heldout_reach_error")
+    assert a["epochs"] == [0, 1] and a["samples"] == [0.0, 10.0]  # epoch 2 missing in seed 0
+    assert a["mean"] == [5.0, 3.0] and a["min"] == [4.0, 2.0] and a["max"] == [6.0, 4.0]
+    assert a["sd"] == pytest.approx([np.sqrt(2), np.sqrt(2)])
+    share = aggregate({0: run([1, 1, 1])}, "t", "s_space_share")
+    assert share["mean"] == [0.0, 0.1, 0.2]
+
+
+def test_parse_arms():
+    arms = parse_arms(f"passive,least_confident_fixed,{ROOT / 'configs/experiments/james_passive.yaml'}", PLANAR)
+    assert [a.name for a in arms] == ["passive", "least_confident_fixed", "james_passive"]
+    assert arms[0].overrides == ['tasks.reach.exploration.mode="passive"']
+    assert "tasks.reach.exploration.give_up_after_clipped=2" in arms[1].overrides
+    assert arms[2].overrides == [] and arms[2].experiment.name == "james_passive.yaml"
+    with pytest.raises(ValueError, match="not one of"):
+        parse_arms("passive,bogus", PLANAR)
+    with pytest.raises(ValueError, match="twice"):
+        parse_arms("passive,passive", PLANAR)
+    assert set(ARMS["literal"]) == {"mode", "goal", "score_only_u_space", "skip_clipped", "give_up_after_clipped"}
+
+
+@pytest.fixture(scope="module")
+def comparison(tmp_path_factory):
+    base = tmp_path_factory.mktemp("cmp")
+    exp = base / "planar.yaml"
+    shutil.copy(PLANAR, exp)
+    arms = parse_arms("passive,literal,least_confident_fixed", exp)
+    log = []
+    res = compare(exp, arms, [0, 1], base / "out", InProcessRunner(), jobs=2, extra=TINY, progress=log.append)
+    return base, exp, arms, res, log
+
+
+def test_comparison_writes_curves_thresholds_and_tests(comparison):
+    base, _, _, res, log = comparison
+    out = base / "out"
+    assert (base / "heldout" / "planar_reach.npz").exists()  # built once beside the experiment
+    assert sum("ran" in x for x in log) == 6
+    saved = json.loads((out / "compare.json").read_text())
+    assert saved["reference"] == "passive" and saved["arms"] == ["passive", "literal", "least_confident_fixed"]
+    tr = saved["tasks"]["reach"]
+    passive = tr["curves"]["heldout_reach_error"]["passive"]
+    assert passive["samples"] == [0.0, 10.0, 20.0, 30.0] and len(passive["per_seed"]) == 2
+    assert tr["threshold"] == pytest.approx(passive["mean"][-1])
+    stt = tr["samples_to_threshold"]
+    assert 0 < stt["passive"]["mean_curve"] <= 30.0 and stt["passive"]["ratio_reference_over_arm"] == 1.0
+    for arm in ("literal", "least_confident_fixed"):
+        t = tr["tests"]["heldout_reach_error"][arm]
+        assert t["n"] == 2 and t["budget_epoch"] == 3 and t["p_min"] == 0.5
+        assert t["mean"] == pytest.approx(t["reference_mean"] - t["arm_mean"])
+        # Same seed, same untrained networks and arm: epoch 0 scores the same in every arm.
+        c = tr["curves"]["heldout_reach_error"][arm]
+        assert c["per_seed"][0][0] == pytest.approx(passive["per_seed"][0][0])
+    text = (out / "compare.md").read_text()
+    assert "ratio passive / arm" in text and "Paired sign-flip test" in text
+    for key in ("heldout_reach_error", "heldout_coverage", "s_space_share"):
+        assert (out / f"curves_reach_{key}.png").stat().st_size > 5000
+    assert (out / "report" / "report.md").exists() and (out / "report" / "fig5_confidence_maps.png").exists()
+
+
+def test_comparison_keeps_finished_runs(comparison):
+    base, exp, arms, res, _ = comparison
+    log = []
+    again = compare(exp, arms, [0, 1], base / "out", InProcessRunner(), jobs=1, extra=TINY, progress=log.append)
+    assert sum("kept" in x for x in log) == 6 and not any("held-out" in x for x in log)
+    assert again["tasks"]["reach"]["threshold"] == res["tasks"]["reach"]["threshold"]
+
+
+def test_run_states(tmp_path, comparison):
+    base = comparison[0]
+    done = base / "out" / "runs" / "passive" / "seed_0"
+    spec = RunSpec("passive", 0, PLANAR, TINY, done, tmp_path / "log")
+    assert spec.state() == "done"
+    assert RunSpec("passive", 0, PLANAR, ["epochs=5", *TINY[1:]], done, tmp_path / "log").state() == "partial"
+    assert RunSpec("passive", 0, PLANAR, TINY, tmp_path / "nothing", tmp_path / "log").state() == "new"
+
+
+def test_cli_runner_runs_confsm_run_in_a_subprocess(tmp_path):
+    spec = RunSpec("passive", 4, PLANAR, ["epochs=2", "steps_per_epoch=5", "iterations=20"], tmp_path / "r",
+                   tmp_path / "logs" / "r.log")  # fmt: skip
+    CliRunner(timeout=240).run(spec)
+    lines = [json.loads(x) for x in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
+    assert [m["epoch"] for m in lines] == [0, 1, 2] and spec.state() == "done"
+    assert "confsm.cli run" in spec.log.read_text()
+    cfg = (tmp_path / "r" / "config.yaml").read_text()
+    assert "seed: 4" in cfg
+
+
+def test_cli_runner_reports_a_failed_run(tmp_path):
+    spec = RunSpec("passive", 0, tmp_path / "missing.yaml", [], tmp_path / "r", tmp_path / "r.log")
+    with pytest.raises(RuntimeError, match="exit status"):
+        CliRunner(timeout=120).run(spec)
