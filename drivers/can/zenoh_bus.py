@@ -53,13 +53,19 @@ _EXTENDED, _REMOTE, _ERROR, _FD, _BRS, _ESI = 0x01, 0x02, 0x04, 0x08, 0x10, 0x20
 # Rendezvous ports live below Linux's ephemeral range (32768-60999) so that no outgoing
 # connection is handed one of them.
 PORT_BASE, PORT_SPAN = 17000, 15000
-# Zenoh settings a bus adds to its session unless given a whole zenoh_config: gossip builds the mesh, a fast retry
-# lets survivors find a new listener quickly, a short lease drops a hung peer within a second.
+# Zenoh settings a bus adds to its session unless given a whole zenoh_config: gossip builds the
+# mesh; a fast retry lets survivors find a new listener quickly; a short lease drops a hung peer
+# within a second; no scouting delay, since open() would otherwise wait 0.5 s now and then for
+# peers that the bus's own join wait (matching subscribers) looks for anyway.
 _SESSION_EXTRA = {
     "scouting/gossip/enabled": True,
+    "scouting/delay": 0,
     "connect/retry": {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2},
     "transport/link/tx/lease": 1000,
 }
+# On loopback a handshake takes milliseconds; a short bound also keeps shutdown() from waiting
+# out a connection attempt to a port that some other program holds.
+_LOOPBACK_EXTRA = {**_SESSION_EXTRA, "transport/unicast/open_timeout": 1000, "transport/unicast/accept_timeout": 1000}
 
 _open_buses: weakref.WeakSet[ZenohBus] = weakref.WeakSet()
 
@@ -78,6 +84,11 @@ def rendezvous_port(channel: str) -> int:
 
 def frames_key(channel: str) -> str:
     return f"can/{channel}/frames"
+
+
+def sync_key(channel: str, bus_id: str) -> str:
+    """Each bus answers queries here (see `ZenohBus.shutdown`)."""
+    return f"can/{channel}/sync/{bus_id}"
 
 
 def encode_frame(msg: can.Message, timestamp: float) -> bytes:
@@ -168,6 +179,7 @@ class ZenohBus(can.BusABC):
     :param rx_queue_size: frames kept unread before the oldest are dropped (counted in
         `rx_overruns`, like a controller's RX overrun); 0 keeps all.
     :param join_timeout: seconds a connecting bus waits for another bus to be reachable.
+    :param drain_timeout: seconds `shutdown` waits for the other buses to take in what this one sent.
     """
 
     def __init__(
@@ -183,6 +195,7 @@ class ZenohBus(can.BusABC):
         preserve_timestamps: bool = False,
         rx_queue_size: int = 100_000,
         join_timeout: float = 2.0,
+        drain_timeout: float = 1.0,
         **kwargs: Any,
     ):
         channel = "can0" if channel is None else str(channel)
@@ -198,6 +211,8 @@ class ZenohBus(can.BusABC):
         self._sender = int.from_bytes(os.urandom(4), "little")
         self._seq = 0
         self._tx_lock = threading.Lock()
+        self._sent_any = False
+        self._drain_timeout = drain_timeout
         self._expected: dict[int, int] = {}
         self.frames_lost = 0
         self.rx_overruns = 0
@@ -219,6 +234,12 @@ class ZenohBus(can.BusABC):
                 express=True,
                 reliability=zenoh.Reliability.RELIABLE,
                 allowed_destination=zenoh.Locality.REMOTE,
+            )
+            here = sync_key(channel, f"{self._sender:08x}")
+            self._sync = self._session.declare_queryable(
+                here,
+                zenoh.handlers.Callback(lambda q: q.reply(here, b""), indirect=False),
+                allowed_origin=zenoh.Locality.REMOTE,
             )
             if self._joining:
                 self._wait_for_peer(join_timeout)
@@ -244,13 +265,13 @@ class ZenohBus(can.BusABC):
         here = f"tcp/127.0.0.1:{self._rendezvous}"
         self.channel_info = f"Zenoh CAN bus {self.channel} (loopback {here})"
         try:
-            session = zenoh.open(to_zenoh_config(ZenohConfig(listen=[here], extra=_SESSION_EXTRA)))
+            session = zenoh.open(to_zenoh_config(ZenohConfig(listen=[here], extra=_LOOPBACK_EXTRA)))
             self._joining = False
             return session
         except zenoh.ZError:
             # Someone holds the port: normally the channel's first bus, which we join.
             self._joining = True
-            cfg = ZenohConfig(listen=["tcp/127.0.0.1:0"], connect=[here], extra=_SESSION_EXTRA)
+            cfg = ZenohConfig(listen=["tcp/127.0.0.1:0"], connect=[here], extra=_LOOPBACK_EXTRA)
             return self._zopen(to_zenoh_config(cfg))
 
     def _zopen(self, conf: zenoh.Config) -> zenoh.Session:
@@ -328,16 +349,41 @@ class ZenohBus(can.BusABC):
             with self._tx_lock:
                 self._pub.put(_HEADER.pack(_VERSION, self._sender, self._seq) + frames)
                 self._seq = (self._seq + len(chunk)) % (1 << 32)
+                self._sent_any = True
         if self.receive_own_messages:
             for m, t in stamped:
                 self._enqueue(_copy(m, t, self.channel))
 
+    def _drain(self) -> None:
+        """Wait until every other bus has taken in what this one sent (or `drain_timeout` passes).
+
+        Closing a session right after a burst would lose its tail: Zenoh's close message travels
+        at CONTROL priority, ahead of the REAL_TIME frames still queued. A query on the frames'
+        priority lane is answered only after the frames before it, so its replies mean delivered.
+        """
+        replies = self._session.get(
+            sync_key(self.channel, "*"),
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=self._drain_timeout,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
+            allowed_destination=zenoh.Locality.REMOTE,
+        )
+        for _ in replies:
+            pass
+
     def shutdown(self) -> None:
+        """Deliver what was sent (bounded by `drain_timeout`), then close the session."""
         if self._is_shutdown:
             return
         super().shutdown()
         _open_buses.discard(self)
         with contextlib.suppress(zenoh.ZError):
+            if self._sent_any:
+                self._drain()
+            self._sync.undeclare()
             self._sub.undeclare()
             self._pub.undeclare()
         self._session.close()
