@@ -11,11 +11,13 @@ Then, per task, into DIR:
   seeds against the number of samples (exploration steps), for each held-out metric;
 - samples to threshold: the samples each arm's mean curve needs to reach the reference arm's
   (passive's) final mean reaching error, linearly interpolated between evaluations, and the
-  ratio reference / arm; also per seed;
+  ratio reference / arm; also per seed, and the same on the median curves (one bad seed can
+  drag a mean curve);
 - a paired test at a fixed budget (the last epoch, or `--budget-epoch`): over seeds, the
   difference reference - arm of the final reaching error (and prediction error, coverage),
-  with an exact sign-flip permutation test (all 2^n sign patterns; with n seeds the smallest
-  two-sided p is 2 / 2^n, 0.0625 for 5 seeds);
+  with an exact sign-flip permutation test on the differences and on their signed ranks (the
+  exact Wilcoxon signed-rank test); all 2^n sign patterns, so with n seeds the smallest two-sided
+  p is 2 / 2^n: 0.0625 for 5 seeds;
 - `compare.md` and `compare.json`, and a side-by-side report of each arm's first seed (`report/`).
 """
 
@@ -203,29 +205,44 @@ def _run_one(runner, spec: RunSpec) -> tuple[str, int, str]:
 
 
 # --- statistics -------------------------------------------------------------------------------
-def sign_flip_test(d: Sequence[float], max_exact: int = 20, draws: int = 200_000, seed: int = 0) -> dict[str, Any]:
+def sign_flip_test(
+    d: Sequence[float], ranks: bool = False, max_exact: int = 20, draws: int = 200_000, seed: int = 0
+) -> dict[str, Any]:
     """Paired permutation test of mean(d) = 0 by flipping the signs of the differences `d`.
 
-    Exact (all 2^n patterns) for n <= `max_exact`, else `draws` random patterns. Returns the mean,
-    the two-sided p, the one-sided p for mean(d) > 0 and the smallest two-sided p n pairs allow.
+    With `ranks`, the differences are replaced by their signed ranks (zeros dropped, ties averaged):
+    the exact Wilcoxon signed-rank test, less swayed by one outlying seed. Exact (all 2^n patterns)
+    for n <= `max_exact`, else `draws` random patterns. Returns the mean difference, the two-sided
+    p, the one-sided p for mean(d) > 0 and the smallest two-sided p n pairs allow.
     """
     d = np.asarray([x for x in d if x is not None and not math.isnan(x)], float)
+    mean = float(d.mean()) if len(d) else None
+    if ranks:
+        d = d[d != 0]
+        order = np.abs(d).argsort(kind="stable")
+        r = np.empty(len(d))
+        r[order] = np.arange(1, len(d) + 1)
+        for v in np.unique(np.abs(d)):  # ties share their average rank
+            tie = np.abs(d) == v
+            r[tie] = r[tie].mean()
+        d = np.sign(d) * r
     n = len(d)
     if n == 0:
-        return {"n": 0, "mean": None, "p_two_sided": None, "p_greater": None, "p_min": None, "exact": True}
+        return {"n": 0, "mean": mean, "p_two_sided": 1.0 if ranks and mean is not None else None,
+                "p_greater": None, "p_min": None, "exact": True}  # fmt: skip
     exact = n <= max_exact
     if exact:
         signs = ((np.arange(2**n)[:, None] >> np.arange(n)) & 1) * 2.0 - 1.0
     else:
         signs = np.random.default_rng(seed).choice([-1.0, 1.0], size=(draws, n))
-    means = signs @ d / n
+    stats = signs @ d / n
     obs = d.mean()
     eps = 1e-12 * max(1.0, abs(obs))
     return {
         "n": n,
-        "mean": float(obs),
-        "p_two_sided": float(np.mean(np.abs(means) >= abs(obs) - eps)),
-        "p_greater": float(np.mean(means >= obs - eps)),
+        "mean": mean,
+        "p_two_sided": float(np.mean(np.abs(stats) >= abs(obs) - eps)),
+        "p_greater": float(np.mean(stats >= obs - eps)),
         "p_min": float(2.0 / 2**n) if exact else None,
         "exact": exact,
     }
@@ -254,7 +271,7 @@ def _curve(metrics: list[dict], task: str, key: str) -> dict[int, tuple[float, f
 
 
 def aggregate(runs: Mapping[int, list[dict]], task: str, key: str) -> dict[str, list[float]] | None:
-    """Mean, sd, min and max over seeds at each epoch measured in every seed."""
+    """Mean, sd, median, min and max over seeds at each epoch measured in every seed."""
     curves = [_curve(m, task, key) for m in runs.values()]
     epochs = sorted(set.intersection(*(set(c) for c in curves))) if curves else []
     if not epochs:
@@ -266,6 +283,7 @@ def aggregate(runs: Mapping[int, list[dict]], task: str, key: str) -> dict[str, 
         "samples": x.tolist(),
         "mean": v.mean(0).tolist(),
         "sd": v.std(0, ddof=1).tolist() if len(v) > 1 else [0.0] * len(epochs),
+        "median": np.median(v, 0).tolist(),
         "min": v.min(0).tolist(),
         "max": v.max(0).tolist(),
         "per_seed": v.tolist(),
@@ -341,21 +359,23 @@ def analyse(specs: Sequence[RunSpec], ref: str, budget_epoch: int | None = None)
         r = curves["heldout_reach_error"].get(ref)
         tr: dict[str, Any] = {"curves": curves}
         if r is not None:
-            threshold = r["mean"][-1]
-            need = {}
-            for a, c in curves["heldout_reach_error"].items():
-                if c is None:
-                    continue
-                x, per = np.array(c["samples"]), np.array(c["per_seed"])
-                need[a] = {
-                    "mean_curve": samples_to_threshold(x, np.array(c["mean"]), threshold),
-                    "per_seed": [samples_to_threshold(x, row, threshold) for row in per],
-                }
-            n_ref = need[ref]["mean_curve"]
-            for v in need.values():
-                v["ratio_reference_over_arm"] = n_ref / v["mean_curve"] if n_ref and v["mean_curve"] else None
-            tr["threshold"] = threshold
-            tr["samples_to_threshold"] = need
+            # On the mean curves (as asked), and on the median curves: one bad seed can drag a mean.
+            for stat in ("mean", "median"):
+                threshold = r[stat][-1]
+                need = {}
+                for a, c in curves["heldout_reach_error"].items():
+                    if c is None:
+                        continue
+                    x, per = np.array(c["samples"]), np.array(c["per_seed"])
+                    need[a] = {
+                        "curve": samples_to_threshold(x, np.array(c[stat]), threshold),
+                        "per_seed": [samples_to_threshold(x, row, threshold) for row in per],
+                    }
+                n_ref = need[ref]["curve"]
+                for v in need.values():
+                    v["ratio_reference_over_arm"] = n_ref / v["curve"] if n_ref and v["curve"] else None
+                tr[f"threshold_{stat}"] = threshold
+                tr[f"samples_to_threshold_{stat}"] = need
         tests: dict[str, Any] = {}
         for key in TESTED:
             ref_runs = by_arm[ref]
@@ -377,6 +397,7 @@ def analyse(specs: Sequence[RunSpec], ref: str, budget_epoch: int | None = None)
                 # d > 0 means the arm did better than the reference.
                 d = [(r_ - a_) if lower else (a_ - r_) for _, _, _, r_, a_ in pairs]
                 t = sign_flip_test(d)
+                t["p_two_sided_signed_rank"] = sign_flip_test(d, ranks=True)["p_two_sided"]
                 t.update(
                     budget_epoch=pairs[0][1],
                     budget_samples=pairs[0][2],
@@ -408,8 +429,8 @@ def _plot_curves(res: dict, out: Path) -> list[Path]:
                 (line,) = ax.plot(x, m, "-o", ms=3, label=f"{a} (n={len(c['per_seed'])})")
                 ax.fill_between(x, c["min"], c["max"], color=line.get_color(), alpha=0.12, lw=0)
                 ax.fill_between(x, m - sd, m + sd, color=line.get_color(), alpha=0.22, lw=0)
-            if key == "heldout_reach_error" and "threshold" in tr:
-                ax.axhline(tr["threshold"], color="k", ls=":", lw=1, label=f"{res['reference']} final")
+            if key == "heldout_reach_error" and "threshold_mean" in tr:
+                ax.axhline(tr["threshold_mean"], color="k", ls=":", lw=1, label=f"{res['reference']} final mean")
             if lower:
                 ax.set_yscale("log")
             ax.set_xlabel("samples (exploration steps)")
@@ -459,18 +480,20 @@ def write_outputs(res: dict, specs: Sequence[RunSpec], out: Path) -> None:
                 c = tr["curves"][k].get(a)
                 cells.append("–" if c is None else f"{_f(c['mean'][-1])} ± {_f(c['sd'][-1], 2)}")
             md.append(f"| {a} | " + " | ".join(cells) + " |")
-        if "threshold" in tr:
+        for stat in ("mean", "median"):
+            if f"threshold_{stat}" not in tr:
+                continue
             md += [
                 "",
-                f"Samples to reach `{ref}`'s final mean reaching error ({_f(tr['threshold'])}), on the mean curve "
-                "(interpolated between evaluations) and per seed (– = not reached):",
+                f"Samples to reach `{ref}`'s final {stat} reaching error ({_f(tr[f'threshold_{stat}'])}), on the "
+                f"{stat} curve over seeds (interpolated between evaluations) and per seed (– = not reached):",
                 "",
-                f"| arm | samples (mean curve) | ratio {ref} / arm | per seed |",
+                f"| arm | samples ({stat} curve) | ratio {ref} / arm | per seed |",
                 "|---|---|---|---|",
             ]
-            for a, v in tr["samples_to_threshold"].items():
+            for a, v in tr[f"samples_to_threshold_{stat}"].items():
                 per = ", ".join(_f(x, 4) for x in v["per_seed"])
-                md.append(f"| {a} | {_f(v['mean_curve'], 4)} | {_f(v['ratio_reference_over_arm'])} | {per} |")
+                md.append(f"| {a} | {_f(v['curve'], 4)} | {_f(v['ratio_reference_over_arm'])} | {per} |")
         if tr["tests"]:
             md += [
                 "",
@@ -478,15 +501,15 @@ def write_outputs(res: dict, specs: Sequence[RunSpec], out: Path) -> None:
                 "is better; for coverage arm - reference):",
                 "",
                 f"| metric | arm | budget (epoch, samples) | {ref} mean | arm mean | mean difference | "
-                "p two-sided | p one-sided (arm better) | n | smallest p possible |",
-                "|---|---|---|---|---|---|---|---|---|---|",
+                "p two-sided | p one-sided (arm better) | p two-sided, signed ranks | n | smallest p possible |",
+                "|---|---|---|---|---|---|---|---|---|---|---|",
             ]
             for key, per_arm in tr["tests"].items():
                 for a, t in per_arm.items():
                     md.append(
                         f"| {key} | {a} | {t['budget_epoch']}, {t['budget_samples']:.0f} | {_f(t['reference_mean'])} | "
                         f"{_f(t['arm_mean'])} | {_f(t['mean'])} | {_f(t['p_two_sided'])} | {_f(t['p_greater'])} | "
-                        f"{t['n']} | {_f(t['p_min'])} |"
+                        f"{_f(t['p_two_sided_signed_rank'])} | {t['n']} | {_f(t['p_min'])} |"
                     )
         md += ["", "Learning curves:", ""]
         md += [f"![{p.stem}]({p.name})" for p in figs if p.name.startswith(f"curves_{task}_")]
@@ -525,10 +548,12 @@ def run(args: argparse.Namespace) -> int:
     )
     print(f"confsm compare: {Path(args.out) / 'compare.md'}", flush=True)
     for task, tr in res["tasks"].items():
-        for a, v in tr.get("samples_to_threshold", {}).items():
+        for a, v in tr.get("samples_to_threshold_mean", {}).items():
+            med = tr["samples_to_threshold_median"][a]
             print(
-                f"  {task} {a}: samples to threshold {_f(v['mean_curve'], 4)}, "
-                f"ratio {_f(v['ratio_reference_over_arm'])}"
+                f"  {task} {a}: samples to {res['reference']}'s final error "
+                f"(mean) {_f(v['curve'], 4)}, ratio {_f(v['ratio_reference_over_arm'])}; "
+                f"(median) {_f(med['curve'], 4)}, ratio {_f(med['ratio_reference_over_arm'])}"
             )
     return 0
 
@@ -537,3 +562,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="confsm compare", description=__doc__.splitlines()[0])
     add_arguments(p)
     return run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -414,3 +414,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="confsm report", description=__doc__.splitlines()[0])
     add_arguments(p)
     return run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

@@ -34,6 +34,20 @@ def test_sign_flip_test_on_known_cases():
     assert sign_flip_test([None, float("nan"), 2.0])["n"] == 1
 
 
+def test_signed_rank_version_is_wilcoxon():
+    # Signed ranks of [-1, 2, 3, 4, 5] are [-1, 2, 3, 4, 5]; W+ = 14 of 15. Patterns with W+ >= 14: 2 of 32.
+    t = sign_flip_test([-0.1, 0.2, 0.3, 0.4, 0.5], ranks=True)
+    assert t["p_greater"] == pytest.approx(2 / 32) and t["p_two_sided"] == pytest.approx(4 / 32)
+    # Four small wins and one huge loss: the mean test is all about the loss (17 of 32 patterns as high);
+    # the ranks (2.5 x 4 and -5) count the four wins: 12 of 32 patterns as high.
+    d = [1.0, 1.0, 1.0, 1.0, -100.0]
+    assert sign_flip_test(d)["p_greater"] == pytest.approx(17 / 32)
+    ranked = sign_flip_test(d, ranks=True)
+    assert ranked["p_greater"] == pytest.approx(12 / 32) and ranked["mean"] == pytest.approx(-19.2)
+    tied = sign_flip_test([2.0, 2.0, -2.0, 0.0], ranks=True)  # zero dropped, ranks 2, 2, 2
+    assert tied["n"] == 3 and tied["p_two_sided"] == pytest.approx(1.0)
+
+
 def test_sign_flip_test_matches_brute_force():
     d = np.random.default_rng(3).normal(0.4, 1.0, 7)
     means = [np.mean(np.array(s) * d) for s in itertools.product([-1, 1], repeat=7)]
@@ -103,13 +117,16 @@ def test_comparison_writes_curves_thresholds_and_tests(comparison):
     tr = saved["tasks"]["reach"]
     passive = tr["curves"]["heldout_reach_error"]["passive"]
     assert passive["samples"] == [0.0, 10.0, 20.0, 30.0] and len(passive["per_seed"]) == 2
-    assert tr["threshold"] == pytest.approx(passive["mean"][-1])
-    stt = tr["samples_to_threshold"]
-    assert 0 < stt["passive"]["mean_curve"] <= 30.0 and stt["passive"]["ratio_reference_over_arm"] == 1.0
+    assert tr["threshold_mean"] == pytest.approx(passive["mean"][-1])
+    assert tr["threshold_median"] == pytest.approx(passive["median"][-1])
+    for stat in ("mean", "median"):
+        stt = tr[f"samples_to_threshold_{stat}"]
+        assert 0 < stt["passive"]["curve"] <= 30.0 and stt["passive"]["ratio_reference_over_arm"] == 1.0
     for arm in ("literal", "least_confident_fixed"):
         t = tr["tests"]["heldout_reach_error"][arm]
         assert t["n"] == 2 and t["budget_epoch"] == 3 and t["p_min"] == 0.5
         assert t["mean"] == pytest.approx(t["reference_mean"] - t["arm_mean"])
+        assert t["p_two_sided_signed_rank"] in (0.5, 1.0)  # two pairs: 2/4 or 4/4 of the patterns
         # Same seed, same untrained networks and arm: epoch 0 scores the same in every arm.
         c = tr["curves"]["heldout_reach_error"][arm]
         assert c["per_seed"][0][0] == pytest.approx(passive["per_seed"][0][0])
@@ -125,7 +142,7 @@ def test_comparison_keeps_finished_runs(comparison):
     log = []
     again = compare(exp, arms, [0, 1], base / "out", InProcessRunner(), jobs=1, extra=TINY, progress=log.append)
     assert sum("kept" in x for x in log) == 6 and not any("held-out" in x for x in log)
-    assert again["tasks"]["reach"]["threshold"] == res["tasks"]["reach"]["threshold"]
+    assert again["tasks"]["reach"]["threshold_mean"] == res["tasks"]["reach"]["threshold_mean"]
 
 
 def test_run_states(tmp_path, comparison):
