@@ -1,0 +1,296 @@
+"""Camera frames over Zenoh: a publisher for camera drivers (or the simulator) and a newest-frame subscriber.
+
+Wire format of `<robot>/cam/<name>/image`: a 32-byte little-endian header then the pixel bytes.
+
+    offset size  field
+    0      4     magic b"CFRM"
+    4      1     version (FRAME_VERSION)
+    5      1     encoding (0 rgb8, 1 jpeg)
+    6      2     reserved, 0
+    8      8     seq (uint64, from 1, per publisher)
+    16     8     capture stamp (float64 seconds, in the robot's clock)
+    24     2     width
+    26     2     height
+    28     4     number of pixel bytes that follow (rgb8: width * height * 3)
+
+`<robot>/cam/<name>/info` is a queryable answering JSON: width, height, fx, fy, cx, cy, encoding, rate_hz.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import struct
+import threading
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import zenoh
+
+from drivers.camera_config import CameraConfig
+
+log = logging.getLogger(__name__)
+
+FRAME_MAGIC = b"CFRM"
+FRAME_VERSION = 1
+_HEADER = struct.Struct("<4sBBHQdHHI")
+HEADER_SIZE = _HEADER.size  # 32
+ENCODINGS = ("rgb8", "jpeg")  # index = wire code
+
+
+def image_key(robot: str, name: str) -> str:
+    return f"{robot}/cam/{name}/image"
+
+
+def info_key(robot: str, name: str) -> str:
+    return f"{robot}/cam/{name}/info"
+
+
+class CameraTimeout(TimeoutError):
+    """No answer from a camera within the wall-time timeout."""
+
+
+class FrameTimeout(CameraTimeout):
+    """No frame captured after the requested time arrived in time."""
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One decoded frame. `image` is HxWx3 uint8 RGB and read-only for raw frames (a view of the payload)."""
+
+    seq: int
+    stamp: float
+    width: int
+    height: int
+    encoding: str
+    image: np.ndarray
+
+
+@dataclass(frozen=True)
+class CameraInfo:
+    """What the `info` queryable answers: size, pinhole intrinsics (pixels), encoding, rate (robot clock)."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    encoding: str
+    rate_hz: float
+
+    @classmethod
+    def from_config(cls, cfg: CameraConfig) -> CameraInfo:
+        cx, cy = cfg.principal_point
+        return cls(cfg.width, cfg.height, cfg.fx, cfg.fy, cx, cy, cfg.encoding, cfg.rate_hz)
+
+
+def _check_rgb(rgb: np.ndarray, width: int | None = None, height: int | None = None) -> None:
+    shape_ok = rgb.ndim == 3 and rgb.shape[2] == 3 and (width is None or rgb.shape[:2] == (height, width))
+    if not shape_ok or rgb.dtype != np.uint8:
+        want = f"{height}x{width}x3" if width is not None else "HxWx3"
+        raise ValueError(f"expected a {want} uint8 RGB image, got shape {rgb.shape} dtype {rgb.dtype}")
+
+
+def encode_frame(seq: int, stamp: float, rgb: np.ndarray, encoding: str = "rgb8", jpeg_quality: int = 90) -> bytes:
+    """Header + pixels as one `bytes` (one copy of the pixels for rgb8)."""
+    _check_rgb(rgb)
+    h, w = rgb.shape[:2]
+    if encoding == "rgb8":
+        pixels = memoryview(np.ascontiguousarray(rgb))  # no copy when already contiguous
+    elif encoding == "jpeg":
+        import cv2
+
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+        if not ok:
+            raise ValueError("JPEG encoding failed")
+        pixels = memoryview(buf)
+    else:
+        raise ValueError(f"encoding must be one of {ENCODINGS}, not {encoding!r}")
+    header = _HEADER.pack(FRAME_MAGIC, FRAME_VERSION, ENCODINGS.index(encoding), 0, seq, stamp, w, h, pixels.nbytes)
+    return b"".join((header, pixels))
+
+
+def parse_header(data: bytes) -> tuple[int, float, int, int, str]:
+    """Check a payload and return (seq, stamp, width, height, encoding); ValueError says what is wrong."""
+    if len(data) < HEADER_SIZE:
+        raise ValueError(f"short payload: {len(data)} bytes, header alone is {HEADER_SIZE}")
+    magic, version, enc, _, seq, stamp, w, h, n = _HEADER.unpack_from(data)
+    if magic != FRAME_MAGIC:
+        raise ValueError(f"bad magic {magic!r}")
+    if version != FRAME_VERSION:
+        raise ValueError(f"frame version {version}, this reader knows {FRAME_VERSION}")
+    if enc >= len(ENCODINGS):
+        raise ValueError(f"unknown encoding code {enc}")
+    if len(data) - HEADER_SIZE != n:
+        raise ValueError(f"size mismatch: header says {n} pixel bytes, payload has {len(data) - HEADER_SIZE}")
+    if enc == 0 and n != w * h * 3:
+        raise ValueError(f"size mismatch: {w}x{h} rgb8 needs {w * h * 3} bytes, header says {n}")
+    return seq, stamp, w, h, ENCODINGS[enc]
+
+
+def decode_image(data: bytes, width: int, height: int, encoding: str) -> np.ndarray:
+    """Pixels of a checked payload: a zero-copy view for rgb8, a decoded array for JPEG."""
+    if encoding == "rgb8":
+        return np.frombuffer(data, np.uint8, width * height * 3, HEADER_SIZE).reshape(height, width, 3)
+    import cv2
+
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8, offset=HEADER_SIZE), cv2.IMREAD_COLOR)
+    if bgr is None or bgr.shape != (height, width, 3):
+        got = None if bgr is None else bgr.shape
+        raise ValueError(f"JPEG does not decode to {width}x{height} RGB (got {got})")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+class CameraPublisher:
+    """Publishes one camera's frames on `<robot>/cam/<name>/image` and answers `<robot>/cam/<name>/info`.
+
+    Congestion control is DROP: a slow subscriber loses frames, it never blocks the camera.
+    The session belongs to the caller; `close()` undeclares what this object declared.
+    """
+
+    def __init__(self, session: zenoh.Session, robot: str, name: str, cfg: CameraConfig):
+        self.robot, self.name, self.cfg = robot, name, cfg
+        self.info = CameraInfo.from_config(cfg)
+        self._seq = 0
+        self._lock = threading.Lock()
+        # One reused buffer for raw frames: Zenoh copies a bytearray when it is put, and that copy is
+        # much cheaper than putting a fresh `bytes` per frame (a new large allocation each time).
+        self._buf = bytearray(HEADER_SIZE + cfg.width * cfg.height * 3)
+        self._pixels = np.frombuffer(self._buf, np.uint8, offset=HEADER_SIZE).reshape(cfg.height, cfg.width, 3)
+        self._pub = session.declare_publisher(
+            image_key(robot, name), congestion_control=zenoh.CongestionControl.DROP, express=True
+        )
+        self._info_json = json.dumps(asdict(self.info))
+        self._queryable = session.declare_queryable(info_key(robot, name), self._on_query)
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        query.reply(info_key(self.robot, self.name), self._info_json)
+
+    @property
+    def buffer(self) -> np.ndarray:
+        """The outgoing frame's HxWx3 pixels: render into it (e.g. MuJoCo `render(out=...)`) and pass it to
+        `publish` to save a copy. Write to it only from the thread that publishes."""
+        return self._pixels
+
+    @property
+    def subscribed(self) -> bool:
+        """Whether any subscriber matches now (a simulator may skip rendering while nobody watches)."""
+        return self._pub.matching_status.matching
+
+    def publish(self, rgb: np.ndarray, stamp: float) -> int:
+        """Send one HxWx3 uint8 RGB frame captured at `stamp` (robot clock); returns its sequence number."""
+        cfg = self.cfg
+        _check_rgb(rgb, cfg.width, cfg.height)
+        with self._lock:
+            self._seq += 1
+            if cfg.encoding == "rgb8":
+                n = self._pixels.nbytes
+                _HEADER.pack_into(
+                    self._buf, 0, FRAME_MAGIC, FRAME_VERSION, 0, 0, self._seq, stamp, cfg.width, cfg.height, n
+                )
+                if rgb is not self._pixels:
+                    self._pixels[...] = rgb
+                self._pub.put(self._buf)
+            else:
+                self._pub.put(encode_frame(self._seq, stamp, rgb, cfg.encoding, cfg.jpeg_quality))
+            return self._seq
+
+    def close(self) -> None:
+        self._queryable.undeclare()
+        self._pub.undeclare()
+
+    def __enter__(self) -> CameraPublisher:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class CameraSubscriber:
+    """Keeps only the newest frame of `<robot>/cam/<name>/image`.
+
+    The Zenoh callback only keeps a reference to the newest payload, so it stays short whatever
+    the frame size; the payload is copied out, checked and decoded when a frame is asked for
+    (`latest`, `frame_after`), in the caller's thread. A payload replaced by a newer one before
+    anyone asked is never decoded. Malformed payloads are counted in `malformed` (short ones on
+    arrival, the others when decoded), logged and skipped; `received` counts every arrival.
+    """
+
+    def __init__(self, session: zenoh.Session, robot: str, name: str):
+        self.robot, self.name = robot, name
+        self._session = session
+        self._cond = threading.Condition(threading.Lock())
+        self._pending: zenoh.ZBytes | None = None  # newest payload, not decoded yet
+        self._frame: Frame | None = None  # newest decoded frame
+        self.received = 0
+        self.malformed = 0
+        self._sub = session.declare_subscriber(image_key(robot, name), self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload
+        with self._cond:
+            self.received += 1
+            if len(payload) < HEADER_SIZE:
+                self._skip(f"short payload: {len(payload)} bytes, header alone is {HEADER_SIZE}")
+                return
+            self._pending = payload
+            self._cond.notify_all()
+
+    def _skip(self, why: object) -> None:
+        self.malformed += 1
+        log.warning("%s: skipped malformed frame (%s)", image_key(self.robot, self.name), why)
+
+    def _newest(self) -> Frame | None:
+        """Decode the pending payload if any; called with the condition held."""
+        if self._pending is not None:
+            data = self._pending.to_bytes()  # the one copy on this side; pixels are views of it
+            self._pending = None
+            try:
+                seq, stamp, w, h, enc = parse_header(data)
+                self._frame = Frame(seq, stamp, w, h, enc, decode_image(data, w, h, enc))
+            except ValueError as e:
+                self._skip(e)
+        return self._frame
+
+    def latest(self) -> Frame | None:
+        """The newest frame received so far, or None."""
+        with self._cond:
+            return self._newest()
+
+    def frame_after(self, t: float, timeout: float) -> Frame:
+        """The newest frame whose capture stamp is later than `t` (robot clock), waiting up to `timeout` wall s.
+
+        Never returns a frame captured at or before `t`; raises FrameTimeout otherwise.
+        """
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                frame = self._newest()
+                if frame is not None and frame.stamp > t:
+                    return frame
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    newest = "none" if frame is None else f"{frame.stamp:.6f}"
+                    raise FrameTimeout(
+                        f"{self.robot}/cam/{self.name}: no frame captured after t={t:.6f} within {timeout:g} s "
+                        f"(newest stamp seen: {newest}, {self.received} received, {self.malformed} malformed)"
+                    )
+                self._cond.wait(remaining)
+
+    def info(self, timeout: float = 5.0) -> CameraInfo:
+        """Ask the camera's `info` queryable; raises CameraTimeout without an answer in `timeout` s."""
+        for reply in self._session.get(info_key(self.robot, self.name), timeout=timeout):
+            if reply.ok is not None:
+                return CameraInfo(**json.loads(reply.ok.payload.to_string()))
+        raise CameraTimeout(f"{info_key(self.robot, self.name)}: no info reply within {timeout:g} s")
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+    def __enter__(self) -> CameraSubscriber:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,171 @@
+"""Camera frames over Zenoh between two processes on loopback (the publisher is tests/proc_camera.py)."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+import pytest
+from proc_camera import Proc, pattern
+
+from drivers.camera import (
+    HEADER_SIZE,
+    CameraInfo,
+    CameraPublisher,
+    CameraSubscriber,
+    CameraTimeout,
+    FrameTimeout,
+    encode_frame,
+    parse_header,
+)
+from drivers.camera_config import CameraConfig
+from drivers.zenoh_session import ZenohConfig, open_session
+
+ROBOT = "testbot"
+W, H = 320, 240
+
+
+@pytest.fixture
+def session(zenoh_endpoint):
+    s = open_session(ZenohConfig(listen=[zenoh_endpoint]))
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+@pytest.fixture
+def proc(zenoh_endpoint, session):
+    p = Proc(zenoh_endpoint, ROBOT)
+    try:
+        yield p
+    finally:
+        p.kill()
+
+
+def wait_until(cond, timeout: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < deadline, "condition not met in time"
+        time.sleep(0.005)
+
+
+def test_frames_arrive_intact_in_order(session, proc):
+    with CameraSubscriber(session, ROBOT, "left") as sub:
+        proc.cmd(f"camera left {W} {H} rgb8")
+        proc.send("frames left 40 100")
+        seen = []
+        last = 0.0
+        while last < 40:
+            frame = sub.frame_after(last, timeout=20)
+            assert frame.seq > (seen[-1] if seen else 0)
+            assert frame.stamp == float(frame.seq)
+            assert (frame.width, frame.height, frame.encoding) == (W, H, "rgb8")
+            np.testing.assert_array_equal(frame.image, pattern(frame.seq, W, H))
+            seen.append(frame.seq)
+            last = frame.stamp
+        assert proc.reply() == "ok 40"
+        assert seen[-1] == 40 and len(seen) > 1
+        assert sub.malformed == 0 and sub.received >= len(seen)
+
+
+def test_slow_subscriber_gets_newest_not_backlog(session, proc):
+    with CameraSubscriber(session, ROBOT, "left") as sub:
+        proc.cmd(f"camera left {W} {H} rgb8")
+        assert proc.cmd("frames left 100 0") == "ok 101"  # a burst of 100, then the newest
+        newest = sub.frame_after(100.0, timeout=20)
+        assert newest.seq == 101
+        # nothing was read during the burst, yet the first frame after t=0 is the newest, not frame 1
+        assert sub.frame_after(0.0, timeout=1).seq == 101
+        assert sub.latest().seq == 101
+        with pytest.raises(FrameTimeout):
+            sub.frame_after(101.0, timeout=0.3)  # no queued older frames behind it
+        np.testing.assert_array_equal(newest.image, pattern(101, W, H))
+
+
+def test_frame_after_never_returns_an_older_frame(session, proc):
+    with CameraSubscriber(session, ROBOT, "left") as sub:
+        proc.cmd(f"camera left {W} {H} rgb8")
+        proc.send("frames left 30 50")
+        for t in (0.0, 4.5, 10.0, 17.25, 29.0):
+            assert sub.frame_after(t, timeout=20).stamp > t
+        assert proc.reply() == "ok 30"
+        assert sub.latest().seq == 30
+        with pytest.raises(FrameTimeout) as e:
+            sub.frame_after(30.0, timeout=0.3)
+        msg = str(e.value)
+        assert ROBOT in msg and "left" in msg and "t=30.000000" in msg and "newest stamp seen: 30.000000" in msg
+
+
+def test_frame_after_times_out_without_frames(session):
+    with CameraSubscriber(session, ROBOT, "nobody") as sub:
+        assert sub.latest() is None
+        with pytest.raises(FrameTimeout, match="newest stamp seen: none"):
+            sub.frame_after(0.0, timeout=0.2)
+
+
+def test_malformed_payloads_are_counted_and_skipped(session, proc, caplog):
+    with CameraSubscriber(session, ROBOT, "left") as sub:
+        proc.cmd(f"camera left {W} {H} rgb8")
+        assert proc.cmd("frames left 1 100") == "ok 1"
+        assert sub.frame_after(0.0, timeout=20).seq == 1
+        caplog.set_level(logging.WARNING, logger="drivers.camera")
+        kinds = ["short", "version", "size", "magic", "jpeg"]
+        for i, kind in enumerate(kinds, 1):
+            before = sub.received
+            proc.cmd(f"raw left {kind}")
+            wait_until(lambda before=before: sub.received > before)
+            assert sub.latest().seq == 1  # skipped: the last good frame stays the newest
+            assert sub.malformed == i, kind
+        assert len([r for r in caplog.records if "malformed" in r.getMessage()]) == len(kinds)
+        proc.cmd("frames left 1 100")
+        frame = sub.frame_after(1.0, timeout=20)
+        assert frame.seq == 2 and sub.malformed == len(kinds)
+
+
+def test_info_queryable(session, proc):
+    proc.cmd("camera left 640 480 rgb8")
+    with CameraSubscriber(session, ROBOT, "left") as sub:
+        deadline = time.monotonic() + 20
+        while True:  # the queryable may not be routed to us the instant the camera is declared
+            try:
+                info = sub.info(timeout=1.0)
+                break
+            except CameraTimeout:
+                assert time.monotonic() < deadline
+        assert info == CameraInfo(640, 480, 220.0, 220.0, 319.5, 239.5, "rgb8", 30.0)
+    with CameraSubscriber(session, ROBOT, "absent") as sub, pytest.raises(CameraTimeout, match="absent"):
+        sub.info(timeout=0.3)
+
+
+def test_jpeg_round_trip(session, proc):
+    with CameraSubscriber(session, ROBOT, "jpg") as sub:
+        proc.cmd(f"camera jpg {W} {H} jpeg")
+        assert proc.cmd("frames jpg 3 50") == "ok 3"
+        frame = sub.frame_after(2.0, timeout=20)
+        assert frame.encoding == "jpeg" and frame.seq == 3 and frame.image.shape == (H, W, 3)
+        err = np.abs(frame.image.astype(int) - pattern(3, W, H, smooth=True))
+        assert err.mean() < 2.0 and err.max() < 40
+
+
+def test_header_round_trip_and_errors():
+    rgb = pattern(7, 4, 3)
+    data = encode_frame(7, 1.25, rgb)
+    assert len(data) == HEADER_SIZE + rgb.nbytes
+    assert parse_header(data) == (7, 1.25, 4, 3, "rgb8")
+    with pytest.raises(ValueError, match="short"):
+        parse_header(data[: HEADER_SIZE - 1])
+    with pytest.raises(ValueError, match="size mismatch"):
+        parse_header(data + b"x")
+    with pytest.raises(ValueError, match="version"):
+        parse_header(data[:4] + b"\x02" + data[5:])
+
+
+def test_publish_rejects_wrong_images(session):
+    with CameraPublisher(session, ROBOT, "left", CameraConfig(width=W, height=H)) as pub:
+        with pytest.raises(ValueError, match="240x320x3"):
+            pub.publish(np.zeros((H, W + 1, 3), np.uint8), 0.0)
+        with pytest.raises(ValueError, match="uint8"):
+            pub.publish(np.zeros((H, W, 3), np.float32), 0.0)
+        assert pub.publish(pub.buffer, 0.0) == 1  # rendering into the buffer needs no copy
