@@ -53,7 +53,8 @@ class EvaluationConfig:
     """Held-out evaluation of one task (all values our choice; the paper has no held-out metric).
 
     `heldout`: the held-out file, relative to the experiment file; None: `heldout/<robot>_<task>.npz`
-    (`planar_<task>` on the planar arm). Building: `babbling_steps` U-space steps with `seed`,
+    (`planar_<task>` on the planar arm). Building: `babbling_steps` U-space steps with `seed` (None:
+    3000, or 400 for a settled task, each of whose steps costs up to 2 `settle_steps` more motions),
     `targets` reaching trials whose start lies `horizon` babbling steps before the target,
     `prediction_samples` transitions. Evaluating: `steps` closed-loop commands per trial, success
     within `tolerance` (None: 5 px for a marker state, 2 deg for joint angles), reaching every
@@ -62,7 +63,7 @@ class EvaluationConfig:
     """
 
     heldout: str | None = None
-    babbling_steps: int = 3000
+    babbling_steps: int | None = None
     seed: int = 2009
     targets: int = 20
     horizon: int = 3
@@ -73,7 +74,7 @@ class EvaluationConfig:
     settle_steps: int = 5
 
     def validate(self) -> None:
-        if min(self.babbling_steps, self.targets, self.horizon, self.prediction_samples, self.steps) < 1:
+        if min(self.babbling_steps or 1, self.targets, self.horizon, self.prediction_samples, self.steps) < 1:
             raise ValueError("babbling_steps, targets, horizon, prediction_samples and steps >= 1")
         if self.every < 1 or self.settle_steps < 1:
             raise ValueError("every >= 1 and settle_steps >= 1")
@@ -248,11 +249,19 @@ class BroydenServo:
     The Jacobian ds/du is first estimated by finite differences (one probe and its return per
     joint), then refined by Broyden's rank-one update after every step; it is kept from one call to
     the next. `__call__` runs up to `steps` commands `-pinv(J) (s - goal)`, clipped to the command
-    box, and returns the final state (None if the state was lost).
+    box, stopping early once `done(s)`, and returns the final state (None if the state was lost).
     """
 
-    def __init__(self, env: Environment, goal: np.ndarray, box: tuple[float, float], probe: float = 2.0):
+    def __init__(
+        self,
+        env: Environment,
+        goal: np.ndarray,
+        box: tuple[float, float],
+        done: Callable[[np.ndarray], bool] | None = None,
+        probe: float = 2.0,
+    ):
         self.env, self.goal, self.box, self.probe = env, np.asarray(goal, float), box, probe
+        self.done = done or (lambda s: False)
         self.jac: np.ndarray | None = None
 
     def _estimate(self, s: np.ndarray) -> bool:
@@ -276,8 +285,8 @@ class BroydenServo:
             return s
         s = self.env.observe()
         for _ in range(steps):
-            if s is None:
-                return None
+            if s is None or self.done(s):
+                return s
             u = np.clip(-np.linalg.pinv(self.jac) @ (s - self.goal), *self.box)
             tr = self.env.step(u)
             if tr.s_next is not None and np.any(tr.u_executed):
@@ -454,7 +463,8 @@ def build_heldouts(
         for name, task in cfg.tasks.items():
             ev = evaluation_config(task)
             rng = np.random.default_rng([ev.seed, list(cfg.tasks).index(name)])
-            say(f"held-out set for {name}: {ev.babbling_steps} babbling steps")
+            n_babble = ev.babbling_steps or (400 if name in settled else 3000)
+            say(f"held-out set for {name}: {n_babble} babbling steps")
             for n, e in envs.items():
                 e.move_to(home[n])
             env = envs[name]
@@ -462,11 +472,17 @@ def build_heldouts(
             settle = between = None
             if name in settled:
                 f = settled[name]
-                servo = BroydenServo(envs[f], cfg.tasks[f].exploration.goal_state, command_box(cfg.tasks[f]))
-                steps = 2 * ev.settle_steps
-                tol = 2 * tolerance(cfg.tasks[f])
                 dist_f = state_distance(cfg.tasks[f])
                 goal_f = np.asarray(cfg.tasks[f].exploration.goal_state, float)
+                # Settled well inside the settling task's tolerance, or not seen (2x tolerance at worst).
+                tight = tolerance(cfg.tasks[f]) / 5
+
+                def close(s, goal_f=goal_f, dist_f=dist_f, tight=tight):
+                    return float(dist_f(s, goal_f)) <= tight
+
+                servo = BroydenServo(envs[f], goal_f, command_box(cfg.tasks[f]), close)
+                steps = 2 * ev.settle_steps
+                tol = 2 * tolerance(cfg.tasks[f])
 
                 def settle(servo=servo, steps=steps, tol=tol, dist_f=dist_f, goal_f=goal_f, env=env):
                     s_f = servo(steps)
@@ -485,7 +501,7 @@ def build_heldouts(
                     mover.step(mover_rng.uniform(t_m.motor.low, t_m.motor.high, t_m.motor_dim) * t_m.motor.gain)
                     return True
 
-            b = _babble(env, task, ev.babbling_steps, rng, settle=settle, scene_envs=others, between=between)
+            b = _babble(env, task, n_babble, rng, settle=settle, scene_envs=others, between=between)
             fixed = task.exploration.goal == "fixed"
             meta = {"seed": ev.seed, "settled_by": settled.get(name)}
             ho = _heldout_from(name, task, b, rng, meta, None if fixed else ev.targets)

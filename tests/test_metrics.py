@@ -231,7 +231,9 @@ def test_perfect_models_score_zero_on_fixation_and_reaching(head_setup):
     assert out_f["heldout_reach_start_error"] > 1.0
     assert out_r["heldout_reach_error"] < 1e-6 and out_r["heldout_reach_success"] == 1.0
     assert out_r["heldout_reach_start_error"] > 1.0
-    assert out_f["heldout_prediction_error"] < 1e-9 and out_r["heldout_prediction_error"] < 1e-9
+    assert out_f["heldout_prediction_error"] < 1e-9
+    # The build's servo stops within 1 px of the image centres: the held-out gaze is that exact.
+    assert out_r["heldout_prediction_error"] < 0.05
 
 
 def test_settling_task_must_come_first():
