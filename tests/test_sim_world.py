@@ -9,6 +9,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from confsm.vision import MarkerConfig, detect_marker
 from drivers.config import ConfigError
 from drivers.robot import load_robot
 from sim_bridge.world import MS, World
@@ -27,11 +28,10 @@ def make_world(name: str, cache: str, *overrides: str) -> World:
     return World(load_robot(ROBOTS[name], [f"sim.cache_dir={cache}", *overrides]))
 
 
-def green_centroid(rgb: np.ndarray) -> tuple[float, float] | None:
-    """Centre of the green pixels (the marker is the only saturated green in the scene)."""
-    r, g, b = (rgb[..., i].astype(int) for i in range(3))
-    ys, xs = np.nonzero((g > 100) & (g > 2 * r) & (g > 2 * b))
-    return (xs.mean(), ys.mean()) if len(xs) >= 5 else None
+def marker_xy(rgb: np.ndarray) -> tuple[float, float] | None:
+    """The marker as the learner's detector finds it."""
+    det = detect_marker(rgb, MarkerConfig())
+    return None if det is None else (det.x, det.y)
 
 
 def settle(world: World, ms: int) -> None:
@@ -85,7 +85,7 @@ def test_cameras_see_the_marker_where_it_is(name, model_cache):
         for cam, cfg in w.cfg.cameras.items():
             rgb = w.render(cam)
             assert rgb.shape == (cfg.height, cfg.width, 3) and rgb.dtype == np.uint8
-            seen = green_centroid(rgb)
+            seen = marker_xy(rgb)
             assert seen is not None, f"{cam} does not see the marker"
             x, y = w.project(cam, w.marker_position())
             assert math.hypot(seen[0] - x, seen[1] - y) < 3.0, (cam, seen, (x, y))
@@ -93,25 +93,25 @@ def test_cameras_see_the_marker_where_it_is(name, model_cache):
 
 def test_james_marker_follows_shoulder_pitch_and_upper_arm_roll(model_cache):
     with make_world("james", model_cache) as w:
-        start = green_centroid(w.render("eye"))
+        start = marker_xy(w.render("eye"))
         w.joints["r_shoulder_pitch"].set_desired_position(-45.0)  # raise the arm forward
         settle(w, 800)
-        raised = green_centroid(w.render("eye"))
+        raised = marker_xy(w.render("eye"))
         assert raised[1] < start[1] - 20  # up in the image
         w.joints["r_shoulder_yaw"].set_desired_position(30.0)  # forearm swings inward (toward the body)
         settle(w, 800)
-        inward = green_centroid(w.render("eye"))
+        inward = marker_xy(w.render("eye"))
         assert inward[0] < raised[0] - 20  # left in the image: the body is on the camera's left
 
 
 def test_icub_eyes_turn_the_view(model_cache):
     with make_world("icub", model_cache) as w:
-        before = {c: green_centroid(w.render(c)) for c in w.cfg.cameras}
+        before = {c: marker_xy(w.render(c)) for c in w.cfg.cameras}
         w.joints["eyes_version"].set_desired_position(8.0)  # look right: the scene moves left
         w.joints["eyes_tilt"].set_desired_position(-8.0)  # look down: the scene moves up
         settle(w, 800)
         for c in w.cfg.cameras:
-            after = green_centroid(w.render(c))
+            after = marker_xy(w.render(c))
             assert after[0] < before[c][0] - 15 and after[1] < before[c][1] - 15, (c, before[c], after)
 
 

@@ -1,0 +1,230 @@
+"""The simulator daemon: a MuJoCo robot behind emulated control cards on CAN and cameras on Zenoh.
+
+`SimBridge(robot_cfg)` is the robot driver a robot config names (`driver:
+sim_bridge.daemon:SimBridge`); `confsm sim` loads it by name, and
+
+    python -m sim_bridge.daemon configs/robots/james.yaml [--set key=value ...]
+
+runs it on its own. One world thread does everything in robot time, 1 ms per iteration:
+the card rack drains the bus, ticks every card (which reads and drives its `MujocoJoint`s)
+and sends the broadcasts stamped with robot time; physics advances 1 ms; cameras due are
+rendered and published; the clock is published every `sim.clock_period_ms`. The loop is
+paced to `sim.realtime_factor` robot seconds per wall second, or runs unpaced ("max").
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+import can
+import zenoh
+
+from drivers.camera import CameraPublisher
+from drivers.can.bus import make_bus
+from drivers.can.card import CardRack, cards_for
+from drivers.clock import ClockPublisher
+from drivers.config import ConfigError
+from drivers.liveliness import declare_alive
+from drivers.robot import RobotConfig, load_robot
+from drivers.zenoh_session import open_session
+from sim_bridge.world import World
+
+log = logging.getLogger("sim_bridge")
+
+DAEMON = "sim"  # liveliness token <robot>/alive/sim
+MAX_LAG = 0.5  # wall s behind schedule before a paced loop stops trying to catch up
+
+
+@dataclass
+class LoopStats:
+    """What the world loop did so far (for tools and logs)."""
+
+    robot_time: float = 0.0  # s
+    wall_time: float = 0.0  # s the loop has been running
+    frames: dict[str, int] | None = None  # published, per camera
+    skipped: dict[str, int] | None = None  # due but not rendered: nobody subscribed
+    resyncs: int = 0  # times a paced loop gave up catching up
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.robot_time / self.wall_time if self.wall_time > 0 else 0.0
+
+
+class SimBridge:
+    """A simulated robot on the configured bus and Zenoh network. Start it, then stop it (or use `with`).
+
+    A `session` passed in is used and left open; otherwise one is opened from `robot_cfg.zenoh`
+    and closed by `stop()`.
+    """
+
+    def __init__(self, robot_cfg: RobotConfig, session: zenoh.Session | None = None):
+        self.cfg = robot_cfg
+        self.world = World(robot_cfg)
+        self.sim = self.world.sim
+        joints = [j for part in robot_cfg.can.parts.values() for j in part.joints]
+        self.cards = cards_for(joints, lambda j: self.world.joints[j.name])
+        self._own_session = session is None
+        self.session = session
+        self.bus = None
+        self.cameras: dict[str, CameraPublisher] = {}
+        self.clock: ClockPublisher | None = None
+        self._token = None
+        try:
+            self.bus = make_bus(robot_cfg.can.bus)
+            self.rack = CardRack(self.bus, self.cards)
+            if self.session is None:
+                self.session = open_session(robot_cfg.zenoh)
+            for name, cam in robot_cfg.cameras.items():
+                self.cameras[name] = CameraPublisher(self.session, robot_cfg.name, name, cam)
+            self.clock = ClockPublisher(self.session, robot_cfg.name)
+        except BaseException:
+            self._release()
+            raise
+        self.stats = LoopStats(frames=dict.fromkeys(self.cameras, 0), skipped=dict.fromkeys(self.cameras, 0))
+        self.error: BaseException | None = None  # what ended the world loop, if it failed
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    # ------------------------------------------------------------ life cycle
+
+    def start(self) -> SimBridge:
+        if self._thread is not None:
+            raise RuntimeError("sim bridge already started")
+        self._token = declare_alive(self.session, self.cfg.name, DAEMON)
+        self._thread = threading.Thread(target=self._run, name=f"SimBridge-{self.cfg.name}", daemon=True)
+        self._thread.start()
+        return self
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until the world loop ends (stop() or a failure); True if it has ended."""
+        if self._thread is None:
+            return True
+        self._thread.join(timeout)
+        return not self._thread.is_alive()
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """End the loop, then undeclare, shut the bus down and close an own session. Idempotent."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            if self._thread.is_alive():
+                log.error("%s: world loop did not stop within %s s", self.cfg.name, timeout)
+            self._thread = None
+        self._release()
+
+    def _release(self) -> None:
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+        for pub in self.cameras.values():
+            pub.close()
+        self.cameras = {}
+        if self.clock is not None:
+            self.clock.close()
+            self.clock = None
+        if self.bus is not None:
+            self.bus.shutdown()
+            self.bus = None
+        if self._own_session and self.session is not None:
+            self.session.close()
+        self.session = None
+
+    def __enter__(self) -> SimBridge:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------ the world loop
+
+    def _run(self) -> None:
+        try:
+            self._loop()
+        except Exception as e:
+            self.error = e
+            log.exception("%s: world loop failed", self.cfg.name)
+        finally:
+            self.world.close()  # the renderers' OpenGL contexts belong to this thread
+
+    def _loop(self) -> None:
+        world, rack, stats = self.world, self.rack, self.stats
+        rtf = None if self.sim.realtime_factor == "max" else float(self.sim.realtime_factor)
+        on_demand = self.sim.render_on_demand
+        period_ms = {name: 1000.0 / cam.rate_hz for name, cam in self.cfg.cameras.items()}
+        due_ms = dict.fromkeys(self.cameras, float(world.ms))  # first frame right away
+        clock_every = self.sim.clock_period_ms
+        cameras = list(self.cameras.items())
+        wall0 = time.monotonic()
+        base_wall, base_ms = wall0, world.ms
+        while not self._stop.is_set():
+            rack.tick(world.time)
+            world.step_ms()
+            ms, now = world.ms, world.time
+            for name, pub in cameras:
+                if ms >= due_ms[name] - 1e-6:
+                    due_ms[name] += period_ms[name]
+                    if on_demand and not pub.subscribed:
+                        stats.skipped[name] += 1
+                        continue
+                    pub.publish(world.render(name), now)
+                    stats.frames[name] += 1
+            if ms % clock_every == 0:
+                self.clock.publish(now)
+                stats.robot_time = now
+                stats.wall_time = time.monotonic() - wall0
+            if rtf is not None:
+                ahead = base_wall + (ms - base_ms) * 1e-3 / rtf - time.monotonic()
+                if ahead > 1e-3:
+                    self._stop.wait(ahead)
+                elif ahead < -MAX_LAG:  # e.g. the process was suspended: do not sprint to catch up
+                    base_wall, base_ms = time.monotonic(), ms
+                    stats.resyncs += 1
+        stats.robot_time = world.time
+        stats.wall_time = time.monotonic() - wall0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sim_bridge.daemon", description=__doc__.splitlines()[0])
+    parser.add_argument("robot", help="robot YAML, e.g. configs/robots/james.yaml")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
+    )
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        robot_cfg = load_robot(args.robot, args.set)
+        bridge = SimBridge(robot_cfg).start()
+    except ConfigError as e:
+        print(f"sim_bridge: config error: {e}", file=sys.stderr)
+        return 2
+    except can.CanInitializationError as e:  # the configured bus does not open (make_bus names why)
+        print(f"sim_bridge: {e}", file=sys.stderr)
+        return 2
+    try:
+        print(
+            f"sim_bridge: {robot_cfg.name} ready (bus {robot_cfg.can.bus}, zenoh listen {robot_cfg.zenoh.listen}, "
+            f"cameras {sorted(robot_cfg.cameras)}, realtime_factor {bridge.sim.realtime_factor})",
+            flush=True,
+        )
+        while not stop.is_set() and not bridge.wait(0.2):
+            pass
+    finally:
+        bridge.stop()
+    if bridge.error is not None:
+        print(f"sim_bridge: world loop failed: {bridge.error!r}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
