@@ -1,20 +1,29 @@
 """The `confsm` command line: the composition root.
 
-`confsm sim ROBOT.yaml` starts the robot side the robot config names (`driver: module:attr`),
-loaded by name like a python-can interface, never by a static import: the learner does not
-know whether a simulator or a real robot is on the other side of the bus.
+- `confsm sim ROBOT.yaml`: the robot side the robot config names (`driver: module:attr`), loaded
+  by name like a python-can interface, never by a static import: the learner does not know
+  whether a simulator or a real robot is on the other side of the bus.
+- `confsm run EXPERIMENT.yaml`: embedded, robot side and learner in one process (virtual CAN bus,
+  an in-process Zenoh session).
+- `confsm learn EXPERIMENT.yaml`: the learner as a daemon against a robot already up (a `confsm sim`
+  daemon or a real robot), over the transports its robot config names.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import logging
 import signal
 import sys
 import threading
+import time
+from pathlib import Path
 
 from drivers.config import ConfigError
-from drivers.robot import load_object, load_robot
+from drivers.robot import RobotConfig, load_object, load_robot
+from drivers.zenoh_session import ZenohConfig, open_session
 
 log = logging.getLogger("confsm")
 
@@ -48,6 +57,83 @@ def cmd_sim(args) -> int:
     return 0
 
 
+def split_overrides(items: list[str]) -> tuple[list[str], list[str]]:
+    """`--set robot.X=V` goes to the robot config, every other `--set` to the experiment."""
+    robot = [i.removeprefix("robot.") for i in items if i.startswith("robot.")]
+    return [i for i in items if not i.startswith("robot.")], robot
+
+
+def learner_zenoh(robot: ZenohConfig) -> ZenohConfig:
+    """The learner daemon's session: connect to where the robot side listens, listen nowhere."""
+    return ZenohConfig(
+        mode="peer" if robot.mode == "router" else robot.mode,
+        connect=[*robot.listen, *robot.connect],
+        multicast_scouting=robot.multicast_scouting,
+        shared_memory=robot.shared_memory,
+        lease_ms=robot.lease_ms,
+        extra=robot.extra,
+    )
+
+
+def default_out(name: str) -> Path:
+    return Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def run_learner(args, embedded: bool) -> int:
+    from confsm.config import load_experiment
+    from confsm.experiment import run_experiment
+
+    exp_over, robot_over = split_overrides(args.set)
+    exp_path = Path(args.experiment)
+    exp = load_experiment(exp_path, exp_over)
+    out = Path(args.out) if args.out else default_out(exp.name)
+    if args.resume and not out.exists():
+        raise ConfigError(str(out), "--out", "an existing run folder to resume", str(out))
+    if exp.environment == "planar":
+        from confsm.planar import make_planar_envs
+
+        run_experiment(exp, make_planar_envs(exp), out, resume=args.resume, evaluators=())
+        print(f"confsm: run folder {out}", flush=True)
+        return 0
+    robot = load_robot(exp_path.parent / exp.robot, [*exp.robot_overrides, *robot_over])
+    with contextlib.ExitStack() as stack:
+        envs = open_robot(robot, exp, embedded, stack)
+        run_experiment(exp, envs, out, resume=args.resume, evaluators=())
+    print(f"confsm: run folder {out}", flush=True)
+    return 0
+
+
+def open_robot(robot: RobotConfig, exp, embedded: bool, stack: contextlib.ExitStack) -> dict:
+    """Connect to the robot (starting its side first when embedded); everything closes with `stack`."""
+    from confsm.hal_env import HalRobot
+    from drivers.can.bus import make_bus
+    from drivers.clock import Clock
+
+    # Embedded, both sides share one in-process session that opens no socket (so parallel runs never collide).
+    session = open_session(
+        dataclasses.replace(robot.zenoh, listen=[], connect=[]) if embedded else learner_zenoh(robot.zenoh)
+    )
+    stack.callback(session.close)
+    if embedded:
+        driver = start_robot_side(robot, session=session)
+        stack.callback(driver.stop)
+    bus = make_bus(robot.can.bus)
+    stack.callback(bus.shutdown)
+    clock = Clock(session, robot.name)
+    stack.callback(clock.close)
+    hal = HalRobot(robot, session, bus, clock)
+    stack.callback(hal.close)
+    return {name: hal.environment(exp, name) for name in exp.tasks}
+
+
+def cmd_run(args) -> int:
+    return run_learner(args, embedded=True)
+
+
+def cmd_learn(args) -> int:
+    return run_learner(args, embedded=False)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="confsm", description=__doc__.splitlines()[0])
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -57,6 +143,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("robot", help="robot YAML, e.g. configs/robots/james.yaml")
     s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value")
     s.set_defaults(func=cmd_sim)
+
+    for name, func, text in (
+        ("run", cmd_run, "run an experiment embedded: robot side and learner in one process"),
+        ("learn", cmd_learn, "run the learner as a daemon against a robot that is already up"),
+    ):
+        r = sub.add_parser(name, help=text)
+        r.add_argument("experiment", help="experiment YAML, e.g. configs/experiments/james_active.yaml")
+        r.add_argument("--out", help="run folder (default runs/<name>-<time>)")
+        r.add_argument("--resume", action="store_true", help="continue the run in --out from its store")
+        r.add_argument(
+            "--set", action="append", default=[], metavar="KEY=VALUE", help="override (robot.KEY for the robot config)"
+        )
+        r.set_defaults(func=func)
     return p
 
 

@@ -220,6 +220,9 @@ class ExperimentConfig:
     # `robot`: path to a robot YAML, relative to this file (the CLI resolves it); `planar`: the numpy arm.
     environment: Literal["robot", "planar"] = "robot"
     robot: str | None = None
+    # `--set`-style overrides applied to the robot config for this experiment (e.g. run the
+    # simulator unpaced, `sim.realtime_factor=max`); command-line `--set robot.X=V` come after.
+    robot_overrides: list[str] = field(default_factory=list)
     planar: PlanarConfig = field(default_factory=PlanarConfig)
     seed: int = 0
     epochs: int = 20  # E (Table III)

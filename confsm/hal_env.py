@@ -1,0 +1,161 @@
+"""The learner's environment on the hardware interfaces: CAN motor control, Zenoh cameras, robot clock.
+
+A step is what a robot program does on James or iCub: read the encoders, send POSITION_MOVE
+targets clipped to the joint limits, wait for MOTION_DONE, wait out the step interval in the
+robot's clock, then take the first frame captured after the motion ended and find the marker.
+Nothing here knows whether a simulator or a real robot answers.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from confsm.config import ExperimentConfig, TaskConfig
+from confsm.env import Transition
+from confsm.vision import MarkerConfig, detect_marker
+from drivers.camera import CameraSubscriber
+from drivers.can.motion_control import MotionControl
+from drivers.config import from_dict
+from drivers.robot import RobotConfig
+
+log = logging.getLogger(__name__)
+
+# Joint targets this close to a limit count as reached, not clipped (encoder quantisation).
+CLIP_TOLERANCE_DEG = 1e-6
+
+
+@dataclass
+class HalTimeouts:
+    """Wall-clock bounds on waiting for the robot (our choice; a real robot answers well within them)."""
+
+    motion: float = 10.0
+    frame: float = 5.0
+    clock: float = 30.0
+
+
+class MarkerState:
+    """State = marker pixel position (x, y) in each camera, concatenated; None if any view misses it."""
+
+    def __init__(self, cameras: list[CameraSubscriber], marker: MarkerConfig, timeout: float):
+        self.cameras, self.marker, self.timeout = cameras, marker, timeout
+
+    def read_after(self, t: float) -> np.ndarray | None:
+        out = []
+        for cam in self.cameras:
+            det = detect_marker(cam.frame_after(t, self.timeout).image, self.marker)
+            if det is None:
+                return None
+            out += [det.x, det.y]
+        return np.array(out)
+
+
+class JointState:
+    """State = encoder angles of some joints (iCub reaching: the eyes' version, tilt, vergence)."""
+
+    def __init__(self, motion: MotionControl, joints: list[str], clock, timeout: float):
+        self.motion, self.joints, self.clock, self.timeout = motion, joints, clock, timeout
+
+    def read_after(self, t: float) -> np.ndarray:
+        # The broadcasts come every 5 ms robot time: wait for one stamped after t.
+        pos, stamps = self.motion.encoders(self.joints)
+        wait = 0.005
+        while stamps.min() <= t:
+            self.clock.sleep_until(t + wait, timeout=self.timeout)
+            pos, stamps = self.motion.encoders(self.joints)
+            wait *= 2
+        return pos
+
+
+class HalEnvironment:
+    """One task's motor group and state on the robot (implements `confsm.env.Environment`)."""
+
+    def __init__(self, task: TaskConfig, interval: float, motion: MotionControl, state, clock, timeouts: HalTimeouts):
+        self.task, self.interval, self.motion, self.state, self.clock = task, interval, motion, state, clock
+        self.timeouts = timeouts
+        self.joints = list(task.joints)
+        self.state_dim, self.motor_dim = task.state_dim, task.motor_dim
+        cfg = {j.name: j for j in motion.joints}
+        self.low = np.array([cfg[n].min for n in self.joints])
+        self.high = np.array([cfg[n].max for n in self.joints])
+        self._last: np.ndarray | None = None
+
+    def observe(self) -> np.ndarray | None:
+        self._last = self.state.read_after(self.clock.now())
+        return self._last
+
+    def joint_positions(self) -> np.ndarray:
+        return self.motion.encoders(self.joints)[0]
+
+    def _move(self, target: np.ndarray) -> tuple[float, float]:
+        """Send targets, wait for MOTION_DONE and the rest of the interval; (sent, done) robot times."""
+        t0 = self.clock.now()
+        self.motion.position_move(target, self.joints)
+        t_done = self.motion.wait_motion_done(self.timeouts.motion, joints=self.joints)
+        self.clock.sleep_until(t0 + self.interval, timeout=self.timeouts.clock)
+        return t0, t_done
+
+    def step(self, u: np.ndarray) -> Transition:
+        u = np.asarray(u, dtype=float)
+        s = self._last if self._last is not None else self.observe()
+        q = self.joint_positions()
+        target = np.clip(q + u, self.low, self.high)
+        clipped = bool(np.any(np.abs(target - (q + u)) > CLIP_TOLERANCE_DEG))
+        t0, t_done = self._move(target)
+        s_next = self.state.read_after(t_done)
+        self._last = s_next
+        return Transition(s=s, s_next=s_next, u_commanded=u, u_executed=target - q, clipped=clipped, time=t0)
+
+    def move_to(self, q: np.ndarray) -> None:
+        self._move(np.clip(np.asarray(q, dtype=float), self.low, self.high))
+        self._last = None
+
+    def close(self) -> None:
+        """Resources are shared between tasks and owned by `HalRobot`."""
+
+
+class HalRobot:
+    """The learner's connection to one robot: a bus, a MotionControl per part, camera subscribers, the clock."""
+
+    def __init__(self, robot: RobotConfig, session, bus, clock, timeouts: HalTimeouts | None = None):
+        self.robot, self.session, self.bus, self.clock = robot, session, bus, clock
+        self.timeouts = timeouts or HalTimeouts()
+        self.motion: dict[str, MotionControl] = {}
+        self.cameras: dict[str, CameraSubscriber] = {}
+
+    def part(self, name: str) -> MotionControl:
+        if name not in self.motion:
+            if name not in self.robot.can.parts:
+                raise KeyError(f"robot {self.robot.name} has no part {name!r} (parts: {sorted(self.robot.can.parts)})")
+            mc = MotionControl(name, self.robot.can.parts[name].joints, self.bus, clock=self.clock.now).open()
+            mc.set_control_mode("position")
+            self.motion[name] = mc
+        return self.motion[name]
+
+    def camera(self, name: str) -> CameraSubscriber:
+        if name not in self.cameras:
+            if name not in self.robot.cameras:
+                raise KeyError(
+                    f"robot {self.robot.name} has no camera {name!r} (cameras: {sorted(self.robot.cameras)})"
+                )
+            self.cameras[name] = CameraSubscriber(self.session, self.robot.name, name)
+        return self.cameras[name]
+
+    def environment(self, exp: ExperimentConfig, task_name: str) -> HalEnvironment:
+        task = exp.tasks[task_name]
+        if task.state.kind == "marker":
+            marker = from_dict(MarkerConfig, task.state.marker_params, path=f"tasks.{task_name}.state.marker_params")
+            state = MarkerState([self.camera(c) for c in task.state.cameras], marker, self.timeouts.frame)
+        else:
+            state = JointState(self.part(task.state.part), list(task.state.joints), self.clock, self.timeouts.frame)
+        return HalEnvironment(task, exp.interval(task_name), self.part(task.part), state, self.clock, self.timeouts)
+
+    def close(self) -> None:
+        for mc in self.motion.values():
+            mc.close()
+        for cam in self.cameras.values():
+            cam.close()
+        self.motion.clear()
+        self.cameras.clear()
