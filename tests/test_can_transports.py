@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.metadata
+import itertools
 import json
 import socket
 import struct
@@ -75,17 +76,29 @@ def recv_id(bus: can.BusABC, arbitration_id: int) -> can.Message:
     raise AssertionError(f"no frame {arbitration_id:#x} on {bus.channel_info}")
 
 
+SYNC_NONCES = itertools.count(1)
+
+
 def sync(sender: can.BusABC, receiver: can.BusABC) -> None:
-    """Ping until `receiver` hears `sender`: both know each other's subscriber from here on."""
+    """Ping until `receiver` hears `sender`, then take in every ping sent: nothing of it is left in flight."""
+    nonce = next(SYNC_NONCES)  # tells this sync's pings from an earlier one's
+
+    def ping_seq(msg: can.Message | None) -> int:
+        if msg is None or msg.arbitration_id != PING or len(msg.data) != 8:
+            return -1
+        n, seq = struct.unpack("<II", msg.data)
+        return seq if n == nonce else -1
+
     deadline = time.monotonic() + WAIT
-    while True:
-        sender.send(can.Message(arbitration_id=PING, is_extended_id=False))
-        msg = receiver.recv(0.05)
-        if msg is not None and msg.arbitration_id == PING:
-            break
+    sent, heard = 0, -1
+    while heard < 0:
         assert time.monotonic() < deadline, "buses never heard each other"
-    while receiver.recv(0.05) is not None:  # drop the pings still in flight
-        pass
+        sender.send(can.Message(arbitration_id=PING, data=struct.pack("<II", nonce, sent), is_extended_id=False))
+        sent += 1
+        heard = ping_seq(receiver.recv(0.05))
+    while heard < sent - 1:  # frames of one sender arrive in order: the last ping comes last
+        assert time.monotonic() < deadline, "pings lost"
+        heard = max(heard, ping_seq(receiver.recv(0.1)))
 
 
 # ---------------------------------------------------------------- the zenoh interface in one process
@@ -226,9 +239,11 @@ def test_a_foreign_program_on_the_rendezvous_port_is_a_named_error(channel):
             ZenohBus(channel, port=port, join_timeout=0.5)
 
 
-def test_a_channel_must_be_a_plain_key_chunk():
-    with pytest.raises(can.CanInitializationError, match="key chunk"):
+def test_bad_arguments_are_named_errors():
+    with pytest.raises(can.CanInitializationError, match="without wildcards"):
         ZenohBus("robot/*")
+    with pytest.raises(can.CanInitializationError, match="port= is the loopback rendezvous"):
+        ZenohBus("robot", port=7448, connect="tcp/127.0.0.1:7448")
 
 
 # ---------------------------------------------------------------- make_bus

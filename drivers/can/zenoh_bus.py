@@ -13,8 +13,10 @@ carries one or more frames::
 (consecutive frames count up), so a receiver counts frames lost between two samples of one
 sender (`frames_lost`). Flags: 0x01 extended id, 0x02 remote, 0x04 error, 0x08 FD, 0x10 bit
 rate switch, 0x20 error state indicator. Samples are reliable, congestion control BLOCK,
-priority REAL_TIME; a single frame goes out express, a burst queued while a put was in
-flight goes out as one sample.
+priority REAL_TIME, express: `send` puts one frame per sample at once; `send_many` packs a
+burst into samples of up to `MAX_BATCH` frames (a tenth of the cost per frame, no waiting).
+Each bus also answers queries on `can/C/sync/<sender>`, which `shutdown` uses to make sure
+what it sent has arrived before it closes the session.
 
 Rendezvous (no `listen`, `connect` or `zenoh_config` given). Every bus of a channel derives
 the same loopback port from the channel name (or takes `port=`). The first bus to start
@@ -200,7 +202,7 @@ class ZenohBus(can.BusABC):
     ):
         channel = "can0" if channel is None else str(channel)
         if not channel or any(c in channel for c in "*$?#"):
-            raise can.CanInitializationError(f"zenoh: channel {channel!r} must be a non-empty Zenoh key chunk")
+            raise can.CanInitializationError(f"zenoh: channel {channel!r} must be a Zenoh key without wildcards")
         super().__init__(channel, can_filters=can_filters, **kwargs)
         self.channel = channel
         self.receive_own_messages = receive_own_messages
@@ -225,6 +227,8 @@ class ZenohBus(can.BusABC):
             raise
         try:
             key = frames_key(channel)
+            # Called on Zenoh's own thread (indirect=False): an indirect callback runs on a
+            # non-daemon Python thread that keeps the interpreter from exiting.
             self._sub = self._session.declare_subscriber(key, zenoh.handlers.Callback(self._on_sample, indirect=False))
             # Remote destinations only: this bus delivers its own frames itself when asked to.
             self._pub = self._session.declare_publisher(
@@ -251,6 +255,10 @@ class ZenohBus(can.BusABC):
 
     def _open_session(self, port: int | None, listen: Any, connect: Any, zenoh_config: str | None) -> zenoh.Session:
         self._rendezvous = None
+        if port is not None and (zenoh_config is not None or listen is not None or connect is not None):
+            raise can.CanInitializationError(
+                "zenoh: port= is the loopback rendezvous; with listen/connect/zenoh_config, put it in an endpoint"
+            )
         if zenoh_config is not None:
             conf = self._load_config(zenoh_config)
             self.channel_info = f"Zenoh CAN bus {self.channel} ({zenoh_config})"
@@ -347,7 +355,10 @@ class ZenohBus(can.BusABC):
             chunk = stamped[i : i + MAX_BATCH]
             frames = b"".join(encode_frame(m, t) for m, t in chunk)
             with self._tx_lock:
-                self._pub.put(_HEADER.pack(_VERSION, self._sender, self._seq) + frames)
+                try:
+                    self._pub.put(_HEADER.pack(_VERSION, self._sender, self._seq) + frames)
+                except zenoh.ZError as e:
+                    raise can.CanOperationError(f"zenoh: send on {self.channel_info}: {e}") from e
                 self._seq = (self._seq + len(chunk)) % (1 << 32)
                 self._sent_any = True
         if self.receive_own_messages:
