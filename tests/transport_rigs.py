@@ -29,9 +29,13 @@ T = TypeVar("T")
 
 
 def free_zenoh_channel(prefix: str = "t") -> str:
-    """A fresh channel name whose rendezvous port is free right now (tests never share a port)."""
+    """A fresh channel name whose rendezvous port is free right now (tests never share a port).
+
+    It ends in letters: log writers read a channel name's trailing number as a channel index
+    (python-can's BLF writer fails on one above 65534).
+    """
     while True:
-        channel = f"{prefix}-{uuid.uuid4().hex[:12]}"
+        channel = f"{uuid.uuid4().hex[:12]}-{prefix}"
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
             try:
                 s.bind(("127.0.0.1", rendezvous_port(channel)))
