@@ -151,6 +151,8 @@ class CameraPublisher:
     """
 
     def __init__(self, session: zenoh.Session, robot: str, name: str, cfg: CameraConfig):
+        if not (0 < cfg.width < 65536 and 0 < cfg.height < 65536):
+            raise ValueError(f"{robot}/{name}: width and height must fit the frame header (1..65535)")
         self.robot, self.name, self.cfg = robot, name, cfg
         self.info = CameraInfo.from_config(cfg)
         self._seq = 0

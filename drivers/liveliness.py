@@ -35,9 +35,7 @@ def wait_for_alive(session: zenoh.Session, robot: str, daemon: str, timeout: flo
 class LivelinessWatcher:
     """Tracks which daemons of `robot` are alive; `on_change(daemon, alive)` runs on a Zenoh thread (keep it short)."""
 
-    def __init__(
-        self, session: zenoh.Session, robot: str, on_change: Callable[[str, bool], None] | None = None
-    ):
+    def __init__(self, session: zenoh.Session, robot: str, on_change: Callable[[str, bool], None] | None = None):
         self.robot = robot
         self._prefix = alive_key(robot, "")
         self._on_change = on_change
