@@ -55,7 +55,7 @@ class FrameTimeout(CameraTimeout):
     """No frame captured after the requested time arrived in time."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # eq would compare the arrays elementwise and fail
 class Frame:
     """One decoded frame. `image` is HxWx3 uint8 RGB and read-only for raw frames (a view of the payload)."""
 
@@ -100,7 +100,7 @@ def encode_frame(seq: int, stamp: float, rgb: np.ndarray, encoding: str = "rgb8"
     if encoding == "rgb8":
         pixels = memoryview(np.ascontiguousarray(rgb))  # no copy when already contiguous
     elif encoding == "jpeg":
-        import cv2
+        import cv2  # only JPEG needs OpenCV, which is slow to import
 
         ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
         if not ok:
