@@ -31,6 +31,7 @@ import math
 import time
 from collections.abc import Callable, Iterable, Mapping
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import AbstractContextManager, nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -259,13 +260,16 @@ def run_experiment(
     resume: bool = False,
     progress: bool = True,
     evaluators: Iterable[Evaluator] = (),
+    learning_phase: Callable[[], AbstractContextManager] = nullcontext,
 ) -> list[dict]:
     """Run (or resume) the experiment; returns the per-epoch metrics (as in metrics.jsonl).
 
     `envs` maps each task name to its environment (the caller opens and closes them).
     `evaluators` are called after each epoch's learning (and at epoch 0) as
     `evaluator(task_learner, env, epoch) -> dict`, merged into that task's metrics; the arm is
-    moved back to where it was afterwards.
+    moved back to where it was afterwards. `learning_phase()` is entered around each epoch's
+    off-line learning: the embedded runner pauses a simulated world there, since nothing needs
+    it while Phi and Psi train (a real robot simply holds its pose).
     """
     from confsm.figures import write_run_figures  # matplotlib only when a run is written
 
@@ -284,11 +288,12 @@ def run_experiment(
             started = {n: 0 for n in started}
             t1 = time.perf_counter()
             learn_s = {}
-            for name, learner in run.learners.items():
-                t = time.perf_counter()
-                if epoch > 0:
-                    learner.learn(cfg.iterations)
-                learn_s[name] = time.perf_counter() - t
+            with learning_phase():
+                for name, learner in run.learners.items():
+                    t = time.perf_counter()
+                    if epoch > 0:
+                        learner.learn(cfg.iterations)
+                    learn_s[name] = time.perf_counter() - t
             t2 = time.perf_counter()
             evals = run.evaluate(epoch)
             line = run.record(epoch, t1 - t0, learn_s, time.perf_counter() - t2, evals)
