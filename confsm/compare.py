@@ -24,6 +24,7 @@ Then, per task, into DIR:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import subprocess
@@ -109,9 +110,10 @@ class RunSpec:
     log: Path
 
     def config(self):
+        """The experiment as this run sees it (`robot.` overrides go to the robot config)."""
         from confsm.config import load_experiment
 
-        return load_experiment(self.experiment, [f"seed={self.seed}", *self.overrides])
+        return load_experiment(self.experiment, [f"seed={self.seed}", *split_overrides(self.overrides)[0]])
 
     def state(self) -> str:
         """ "done" (metrics up to the last epoch), "partial" (a checkpoint to resume from) or "new"."""
@@ -165,33 +167,48 @@ class CliRunner:
 
 
 class InProcessRunner:
-    """Planar experiments only, without the CLI: held-out sets and runs in worker processes (development, tests)."""
+    """Without the CLI's `run`/`heldout` commands: each run in a worker process of its own that composes
+    the environments itself (the planar arm, or the embedded robot through `confsm.cli.open_robot`)
+    and adds the held-out evaluators (development, tests). Its log is the worker's own; runs write
+    no progress."""
 
     parallel = staticmethod(lambda n: ProcessPoolExecutor(n, mp_context=get_context("spawn")))
 
     @staticmethod
-    def heldout(experiment: Path, overrides: list[str], log: Path) -> None:
+    @contextlib.contextmanager
+    def _envs(cfg, experiment: Path, robot_overrides: list[str]):
+        if cfg.environment == "planar":
+            from confsm.planar import make_planar_envs
+
+            yield make_planar_envs(cfg)
+            return
+        from confsm.cli import open_robot
+        from drivers.robot import load_robot
+
+        robot = load_robot(experiment.parent / cfg.robot, [*cfg.robot_overrides, *robot_overrides])
+        with contextlib.ExitStack() as stack:
+            yield open_robot(robot, cfg, True, stack)
+
+    @classmethod
+    def heldout(cls, experiment: Path, overrides: list[str], log: Path) -> None:
         from confsm.config import load_experiment
         from confsm.metrics import write_heldouts
-        from confsm.planar import make_planar_envs
 
-        cfg = load_experiment(experiment, overrides)
-        if cfg.environment != "planar":
-            raise ValueError(f"{experiment}: the in-process runner runs planar experiments only")
-        write_heldouts(cfg, experiment, make_planar_envs(cfg))
+        exp_over, robot_over = split_overrides(overrides)
+        cfg = load_experiment(experiment, exp_over)
+        with cls._envs(cfg, experiment, robot_over) as envs:
+            write_heldouts(cfg, experiment, envs)
 
-    @staticmethod
-    def run(spec: RunSpec) -> None:
+    @classmethod
+    def run(cls, spec: RunSpec) -> None:
         from confsm.experiment import run_experiment
         from confsm.metrics import load_heldouts, make_evaluators
-        from confsm.planar import make_planar_envs
 
         cfg = spec.config()
-        if cfg.environment != "planar":
-            raise ValueError(f"{spec.experiment}: the in-process runner runs planar experiments only")
-        envs = make_planar_envs(cfg)
-        evaluators = make_evaluators(cfg, load_heldouts(cfg, spec.experiment), envs, spec.out)
-        run_experiment(cfg, envs, spec.out, resume=spec.state() == "partial", progress=False, evaluators=evaluators)
+        with cls._envs(cfg, spec.experiment, split_overrides(spec.overrides)[1]) as envs:
+            evaluators = make_evaluators(cfg, load_heldouts(cfg, spec.experiment), envs, spec.out)
+            resume = spec.state() == "partial"
+            run_experiment(cfg, envs, spec.out, resume=resume, progress=False, evaluators=evaluators)
 
 
 Runner = CliRunner | InProcessRunner
@@ -202,6 +219,13 @@ def _run_one(runner, spec: RunSpec) -> tuple[str, int, str]:
         return spec.arm, spec.seed, "kept"
     runner.run(spec)
     return spec.arm, spec.seed, "ran"
+
+
+def split_overrides(items: Sequence[str]) -> tuple[list[str], list[str]]:
+    """`robot.X=V` overrides go to the robot config, the rest to the experiment (as `confsm run` does)."""
+    from confsm.cli import split_overrides as split  # imported late: the CLI imports this module
+
+    return split(list(items))
 
 
 # --- statistics -------------------------------------------------------------------------------
@@ -329,7 +353,7 @@ def compare(
     ]
     # Held-out sets first, once per file (every arm of one robot shares them).
     for exp in dict.fromkeys(a.experiment for a in arms):
-        cfg = load_experiment(exp, extra)
+        cfg = load_experiment(exp, split_overrides(extra)[0])
         missing = [t for t in cfg.tasks if not heldout_path(cfg, exp, t).exists()]
         if missing:
             progress(f"building the held-out sets of {exp} ({', '.join(missing)})")

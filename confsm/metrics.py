@@ -59,16 +59,17 @@ class EvaluationConfig:
     `prediction_samples` transitions. Evaluating: `steps` closed-loop commands per trial, success
     within `tolerance` (None: 5 px for a marker state, 2 deg for joint angles), reaching every
     `every` epochs (and at the last one; each trial step costs robot time), `settle_steps` steps of
-    the settling task after each command of a settled task.
+    the settling task after each command of a settled task. The defaults cost 16 x (1 + 4) = 80
+    motions per evaluation: about 7 s wall on the unpaced James simulator, 80 s of robot time.
     """
 
     heldout: str | None = None
     babbling_steps: int | None = None
     seed: int = 2009
-    targets: int = 20
+    targets: int = 16
     horizon: int = 3
     prediction_samples: int = 400
-    steps: int = 5
+    steps: int = 4
     tolerance: float | None = None
     every: int = 1
     settle_steps: int = 5
@@ -521,12 +522,14 @@ class Trials:
     targets: np.ndarray
     paths: np.ndarray
     final_error: np.ndarray
+    first_error: np.ndarray
     start_error: np.ndarray
     lost: np.ndarray
 
     def summary(self, tol: float) -> dict[str, float]:
         return {
             "heldout_reach_error": float(self.final_error.mean()),
+            "heldout_reach_first_error": float(self.first_error.mean()),
             "heldout_reach_median": float(np.median(self.final_error)),
             "heldout_reach_success": float(((self.final_error <= tol) & ~self.lost).mean()),
             "heldout_reach_lost": float(self.lost.mean()),
@@ -552,7 +555,7 @@ def reach_trials(
     scene_envs = scene_envs or {}
     n, ns = len(ho.targets), ho.targets.shape[1]
     paths = np.full((n, steps + 1, ns), np.nan)
-    final, start, lost = np.zeros(n), np.zeros(n), np.zeros(n, bool)
+    final, first, start, lost = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, bool)
     for i, target in enumerate(ho.targets):
         for name, e in scene_envs.items():
             e.move_to(ho.scene[name][i])
@@ -578,8 +581,9 @@ def reach_trials(
         ref = ho.start_s[i] if not got else got[0]
         start[i] = float(dist(ref, target))
         final[i] = float(dist(got[-1], target)) if got else start[i]
+        first[i] = float(dist(seen[1], target)) if len(seen) > 1 and seen[1] is not None else final[i]
         lost[i] = seen[-1] is None
-    return Trials(ho.targets.copy(), paths, final, start, lost)
+    return Trials(ho.targets.copy(), paths, final, first, start, lost)
 
 
 def prediction_errors(phi: Model, ho: HeldOut, dist) -> np.ndarray:
@@ -690,6 +694,7 @@ class HeldOutEvaluator:
                 targets=trials.targets,
                 paths=trials.paths,
                 final_error=trials.final_error,
+                first_error=trials.first_error,
                 start_error=trials.start_error,
                 lost=trials.lost,
             )

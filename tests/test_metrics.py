@@ -78,11 +78,11 @@ def test_ik_inverts_the_projection(planar):
 
 def test_heldout_set_spans_the_reachable_cells(planar):
     _, task, _, ho = planar
-    assert len(ho.targets) == 20 and ho.start_q.shape == (20, 2) and len(ho.pred_s) == 400
+    assert len(ho.targets) == 16 and ho.start_q.shape == (16, 2) and len(ho.pred_s) == 400
     assert not np.isnan(ho.states).any() and not np.isnan(ho.pred_s).any()
     cmap = ConfidenceMap(task.confidence.grid, np.array(task.state_low), np.array(task.state_high))
     cells = {cmap.cell(t) for t in ho.targets}
-    assert len(cells) == 20  # one trial per reachable cell, 20 different cells
+    assert len(cells) == 16  # one trial per reachable cell, 16 different cells
     # A start lies `horizon` = 3 babbling steps before its target: at most 3 * 5 deg per joint away.
     q_targets = np.array([planar_ik(PlanarArm(), t) for t in ho.targets])
     assert np.all(np.abs(q_targets - ho.start_q) <= 15.0 + 1e-6)
@@ -91,8 +91,9 @@ def test_heldout_set_spans_the_reachable_cells(planar):
 def test_perfect_inverse_model_reaches_every_target(planar):
     _, task, arm, ho = planar
     _, psi = perfect_models(arm)
-    tr = reach_trials(arm, psi, ho, steps=5, box=command_box(task), dist=state_distance(task))
+    tr = reach_trials(arm, psi, ho, steps=4, box=command_box(task), dist=state_distance(task))
     assert tr.final_error.max() < 0.05  # pixels
+    assert np.all(tr.first_error < tr.start_error)
     s = tr.summary(5.0)
     assert s["heldout_reach_success"] == 1.0 and s["heldout_reach_lost"] == 0.0
     assert s["heldout_reach_start_error"] > 10.0  # the trials do have somewhere to go
@@ -104,6 +105,7 @@ def test_zero_model_scores_the_start_to_target_distance(planar):
     expected = np.linalg.norm(ho.targets - ho.start_s, axis=1)  # noise-free arm: the start is seen as built
     np.testing.assert_allclose(tr.final_error, expected, atol=1e-9)
     np.testing.assert_allclose(tr.start_error, expected, atol=1e-9)
+    np.testing.assert_allclose(tr.first_error, expected, atol=1e-9)
     assert np.isfinite(tr.paths).all()  # nothing moved, nothing lost
 
 
@@ -166,7 +168,7 @@ def test_evaluator_writes_metrics_every_epoch(tmp_path):
     assert lines[0]["tasks"]["reach"]["heldout_coverage"] == 0.0  # nothing explored at epoch 0
     assert lines[2]["tasks"]["reach"]["heldout_coverage"] > 0.0
     with np.load(tmp_path / "eval" / "reach_epoch_002.npz") as z:
-        assert z["paths"].shape == (20, 6, 2) and z["pred_hat"].shape == z["pred_ds"].shape
+        assert z["paths"].shape == (16, 5, 2) and z["pred_hat"].shape == z["pred_ds"].shape
 
 
 # --- two concurrent tasks, one settling the other's state (iCub-like, linear) -------------------
@@ -211,8 +213,8 @@ def test_perfect_models_score_zero_on_fixation_and_reaching(head_setup):
     heldouts = build_heldouts(cfg, envs)
     fix, rea = heldouts["fixation"], heldouts["reaching"]
     assert set(fix.scene) == {"reaching"} and set(rea.scene) == {"fixation"}
-    assert len(fix.targets) == 20 and np.all(fix.targets == [159.5, 119.5, 159.5, 119.5])
-    assert len(rea.targets) == 20 and rea.meta["settled_by"] == "fixation"
+    assert len(fix.targets) == 16 and np.all(fix.targets == [159.5, 119.5, 159.5, 119.5])
+    assert len(rea.targets) == 16 and rea.meta["settled_by"] == "fixation"
     # Reaching's held-out gaze is where the hand was: M q + c at the trial's arm pose.
     minv, jac = np.linalg.inv(Head.M), image_jacobian()
     learners = {
