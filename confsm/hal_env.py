@@ -140,7 +140,8 @@ class HalRobot:
                 raise KeyError(
                     f"robot {self.robot.name} has no camera {name!r} (cameras: {sorted(self.robot.cameras)})"
                 )
-            self.cameras[name] = CameraSubscriber(self.session, self.robot.name, name)
+            # One frame per step is all a task reads: subscribe only while waiting for it.
+            self.cameras[name] = CameraSubscriber(self.session, self.robot.name, name, on_demand=True)
         return self.cameras[name]
 
     def environment(self, exp: ExperimentConfig, task_name: str) -> HalEnvironment:

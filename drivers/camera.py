@@ -220,15 +220,22 @@ class CameraSubscriber:
     arrival, the others when decoded), logged and skipped; `received` counts every arrival.
     """
 
-    def __init__(self, session: zenoh.Session, robot: str, name: str):
+    def __init__(self, session: zenoh.Session, robot: str, name: str, on_demand: bool = False):
         self.robot, self.name = robot, name
         self._session = session
+        # on_demand: subscribe only while `frame_after` waits. A learner that needs one frame per
+        # step then leaves the camera unmatched in between, and a driver that renders or encodes
+        # only for matching subscribers (the simulator does) does no work for frames nobody reads.
+        self.on_demand = on_demand
         self._cond = threading.Condition(threading.Lock())
         self._pending: zenoh.ZBytes | None = None  # newest payload, not decoded yet
         self._frame: Frame | None = None  # newest decoded frame
         self.received = 0
         self.malformed = 0
-        self._sub = session.declare_subscriber(image_key(robot, name), self._on_sample)
+        self._sub = None if on_demand else self._declare()
+
+    def _declare(self) -> zenoh.Subscriber:
+        return self._session.declare_subscriber(image_key(self.robot, self.name), self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         payload = sample.payload
@@ -266,6 +273,16 @@ class CameraSubscriber:
 
         Never returns a frame captured at or before `t`; raises FrameTimeout otherwise.
         """
+        if not self.on_demand:
+            return self._wait_after(t, timeout)
+        self._sub = self._declare()
+        try:
+            return self._wait_after(t, timeout)
+        finally:
+            self._sub.undeclare()
+            self._sub = None
+
+    def _wait_after(self, t: float, timeout: float) -> Frame:
         deadline = time.monotonic() + timeout
         with self._cond:
             while True:
@@ -289,7 +306,9 @@ class CameraSubscriber:
         raise CameraTimeout(f"{info_key(self.robot, self.name)}: no info reply within {timeout:g} s")
 
     def close(self) -> None:
-        self._sub.undeclare()
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None
 
     def __enter__(self) -> CameraSubscriber:
         return self

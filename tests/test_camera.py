@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import threading
 import time
 
 import numpy as np
@@ -169,3 +170,37 @@ def test_publish_rejects_wrong_images(session):
         with pytest.raises(ValueError, match="uint8"):
             pub.publish(np.zeros((H, W, 3), np.float32), 0.0)
         assert pub.publish(pub.buffer, 0.0) == 1  # rendering into the buffer needs no copy
+
+
+def test_on_demand_subscriber_matches_only_while_waiting(session):
+    """A driver that renders only for matching subscribers renders nothing between on-demand reads."""
+    cfg = CameraConfig(width=W, height=H)
+    published = []
+    stop = threading.Event()
+    with (
+        CameraPublisher(session, ROBOT, "od", cfg) as pub,
+        CameraSubscriber(session, ROBOT, "od", on_demand=True) as sub,
+    ):
+
+        def camera() -> None:  # a 1 kHz "camera" that, like the simulator, skips frames nobody subscribes to
+            stamp = 0.0
+            while not stop.wait(0.001):
+                stamp += 1.0
+                if pub.subscribed:
+                    published.append(pub.publish(pattern(len(published) + 1, W, H), stamp))
+
+        thread = threading.Thread(target=camera)
+        thread.start()
+        try:
+            time.sleep(0.2)
+            assert not published and not pub.subscribed
+            frame = sub.frame_after(10.0, timeout=20)
+            assert frame.stamp > 10.0
+            n = len(published)
+            assert n >= 1
+            time.sleep(0.2)
+            assert not pub.subscribed and len(published) <= n + 1  # at most one already in flight
+            assert sub.frame_after(frame.stamp, timeout=20).stamp > frame.stamp
+        finally:
+            stop.set()
+            thread.join()
