@@ -172,7 +172,7 @@ class SimBridge:
                     if on_demand and not pub.subscribed:
                         stats.skipped[name] += 1
                         continue
-                    pub.publish(world.render(name), now)
+                    pub.publish(world.render(name, out=pub.buffer), now)  # rendered in place: no copy
                     stats.frames[name] += 1
             if ms % clock_every == 0:
                 self.clock.publish(now)
@@ -198,6 +198,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
     )
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL's notes on optional accelerators
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

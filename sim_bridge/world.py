@@ -206,8 +206,8 @@ class World:
         elif self._ms % self._every_ms == 0:
             mujoco.mj_step(self.model, self.data)
 
-    def render(self, camera: str) -> np.ndarray:
-        """The camera's current view, HxWx3 uint8 (a new array each call)."""
+    def render(self, camera: str, out: np.ndarray | None = None) -> np.ndarray:
+        """The camera's current view, HxWx3 uint8: into `out` if given (C-contiguous), else a new array."""
         cfg = self.cfg.cameras[camera]
         key = (cfg.width, cfg.height)
         if key not in self._renderers:
@@ -215,7 +215,7 @@ class World:
         # mj_step leaves body poses at the start of the step: bring them to the current state.
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)
-        return self._renderers[key].render(self.data, self._cam_ids[camera], self._scene_option)
+        return self._renderers[key].render(self.data, self._cam_ids[camera], self._scene_option, out)
 
     def marker_position(self) -> np.ndarray:
         """World position of the hand marker's centre (tests and tools: where the marker really is)."""
@@ -253,10 +253,12 @@ class _Renderer:
         self._cam = mujoco.MjvCamera()
         self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
 
-    def render(self, data: mujoco.MjData, camera_id: int, option: mujoco.MjvOption) -> np.ndarray:
+    def render(
+        self, data: mujoco.MjData, camera_id: int, option: mujoco.MjvOption, out: np.ndarray | None
+    ) -> np.ndarray:
         self._cam.fixedcamid = camera_id
         self._r.update_scene(data, self._cam, option)
-        return self._r.render()
+        return self._r.render(out=out)
 
     def close(self) -> None:
         self._r.close()

@@ -38,6 +38,9 @@ ROOT = Path(__file__).resolve().parents[1]
 ROBOTS = {name: ROOT / "configs" / "robots" / f"{name}.yaml" for name in ("james", "icub")}
 WAIT = 30.0  # generous bound on any wait (2 busy cores)
 TOL = 0.5  # deg
+# The host driver's reply and staleness bounds, raised from its defaults: on a loaded machine a
+# simulator process can be starved for longer than a real board would ever take.
+HOST_TIMEOUTS = {"reply_timeout": 5.0, "stale_after": 5.0}
 
 
 @pytest.fixture(scope="module")
@@ -160,7 +163,8 @@ def marker_after(cam: CameraSubscriber, clock: Clock, marker: MarkerConfig):
 def james(model_cache):
     with robot_side("james", model_cache, "sim.realtime_factor=2.0") as (sim, bus, session):
         arm = sim.cfg.can.parts["right_arm"].joints
-        with MotionControl("right_arm", arm, bus) as mc, CameraSubscriber(session, "james", "eye") as eye:
+        mc = MotionControl("right_arm", arm, bus, **HOST_TIMEOUTS)
+        with mc, CameraSubscriber(session, "james", "eye") as eye:
             mc.set_control_mode("position")
             yield sim, bus, session, mc, eye
 
@@ -254,7 +258,7 @@ def test_encoders_match_the_world_joint_angles(model_cache):
     try:
         joints = cfg.can.parts["right_arm"].joints
         names = [j.name for j in joints]
-        with SimBridge(cfg, session=session) as bridge, MotionControl("right_arm", joints, bus) as mc:
+        with SimBridge(cfg, session=session) as bridge, MotionControl("right_arm", joints, bus, **HOST_TIMEOUTS) as mc:
             mc.set_control_mode("position")
             mc.position_move([-50.0, 35.0, 30.0, 80.0])
             pos = settled(mc, names)
@@ -294,7 +298,7 @@ def test_icub_eyes_verge_on_the_hand(model_cache):
         marker = MarkerConfig()
         cams = {c: CameraSubscriber(session, "icub", c) for c in ("left", "right")}
         try:
-            with MotionControl("head", head, bus) as mc, Clock(session, "icub") as clock:
+            with MotionControl("head", head, bus, **HOST_TIMEOUTS) as mc, Clock(session, "icub") as clock:
                 mc.set_control_mode("position", eyes)
                 cam = sim.cfg.cameras["left"]
                 cx, cy = cam.principal_point
