@@ -20,7 +20,7 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import can
 import zenoh
@@ -47,8 +47,8 @@ class LoopStats:
 
     robot_time: float = 0.0  # s
     wall_time: float = 0.0  # s the loop has been running
-    frames: dict[str, int] | None = None  # published, per camera
-    skipped: dict[str, int] | None = None  # due but not rendered: nobody subscribed
+    frames: dict[str, int] = field(default_factory=dict)  # published, per camera
+    skipped: dict[str, int] = field(default_factory=dict)  # due but not rendered: nobody subscribed
     resyncs: int = 0  # times a paced loop gave up catching up
 
     @property

@@ -5,7 +5,9 @@
 For each robot: the bare world (physics only, 1 ms robot-time steps), each camera rendered
 back to back, then the full `SimBridge` (cards on a virtual bus, cameras, clock, Zenoh in
 process) unpaced (`realtime_factor: max`) with its cameras off (nobody subscribed, so
-nothing is rendered) and on (one subscriber per camera). By default the process is pinned
+nothing is rendered), on (one subscriber per camera, every frame rendered), and as the
+learner takes them (one frame per camera per robot second through on-demand subscribers,
+so the simulator renders only those). By default the process is pinned
 to one core (`--cores 1`), Mesa's llvmpipe included. Figures depend on what else the
 machine is doing: they are not a test.
 """
@@ -21,6 +23,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from drivers.camera import CameraSubscriber  # noqa: E402
+from drivers.clock import Clock  # noqa: E402
 from drivers.robot import load_robot  # noqa: E402
 from drivers.zenoh_session import ZenohConfig, open_session  # noqa: E402
 from sim_bridge.daemon import SimBridge  # noqa: E402
@@ -51,20 +54,28 @@ def bench_world(cfg, seconds: float) -> None:
                   f"{n / (time.perf_counter() - t0):,.0f} fps")  # fmt: skip
 
 
-def bench_bridge(cfg, seconds: float, cameras_on: bool) -> float:
+def bench_bridge(cfg, seconds: float, cameras: str) -> float:
+    """cameras: "off" (nobody subscribes), "on" (one subscriber per camera all along) or "learner" (one
+    frame per camera per robot second, through on-demand subscribers, as the learner takes them)."""
     session = open_session(ZenohConfig())  # in process: no sockets
     subs = []
     try:
         bridge = SimBridge(cfg, session=session)
-        if cameras_on:
-            subs = [CameraSubscriber(session, cfg.name, name) for name in cfg.cameras]
-        with bridge:
-            time.sleep(seconds)
+        if cameras != "off":
+            subs = [CameraSubscriber(session, cfg.name, n, on_demand=cameras == "learner") for n in cfg.cameras]
+        with bridge, Clock(session, cfg.name) as clock:
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                if cameras == "learner":
+                    t = clock.sleep_until(clock.now() + 1.0, timeout=seconds)
+                    for sub in subs:
+                        sub.frame_after(t, timeout=seconds)
+                else:
+                    time.sleep(0.05)
         s = bridge.stats
         frames = ", ".join(f"{n} {k}" for k, n in s.frames.items()) or "none"
-        cams = "on " if cameras_on else "off"
         paper = PAPER_ROBOT_SECONDS / s.realtime_factor
-        print(f"  bridge, cameras {cams}: real-time factor {s.realtime_factor:5.1f} "
+        print(f"  bridge, cameras {cameras:7s}: real-time factor {s.realtime_factor:5.1f} "
               f"({s.robot_time:.1f} robot s in {s.wall_time:.1f} wall s; frames published: {frames}); "
               f"paper-sized run ({PAPER_ROBOT_SECONDS} robot s) ~{paper:.0f} wall s")  # fmt: skip
         return s.realtime_factor
@@ -98,8 +109,8 @@ def main() -> None:
         rates = ", ".join(f"{k} {c.rate_hz:g} Hz" for k, c in cfg.cameras.items())
         print(f"{robot}: {n_cards} cards, cameras {rates} (robot time)")
         bench_world(cfg, args.seconds)
-        bench_bridge(cfg, args.seconds, cameras_on=False)
-        bench_bridge(cfg, args.seconds, cameras_on=True)
+        for cameras in ("off", "on", "learner"):
+            bench_bridge(cfg, args.seconds, cameras)
 
 
 if __name__ == "__main__":
