@@ -80,30 +80,71 @@ def default_out(name: str) -> Path:
 
 
 def run_learner(args, embedded: bool) -> int:
-    from confsm.config import load_experiment
     from confsm.experiment import run_experiment
+    from confsm.metrics import make_evaluators
 
-    exp_over, robot_over = split_overrides(args.set)
-    exp_path = Path(args.experiment)
-    exp = load_experiment(exp_path, exp_over)
+    exp_path, exp, robot_over = load_experiment_args(args)
     out = Path(args.out) if args.out else default_out(exp.name)
     if args.resume and not out.exists():
         raise ConfigError(str(out), "--out", "an existing run folder to resume", str(out))
-    if exp.environment == "planar":
-        from confsm.planar import make_planar_envs
-
-        run_experiment(exp, make_planar_envs(exp), out, resume=args.resume, evaluators=())
-        print(f"confsm: run folder {out}", flush=True)
-        return 0
-    robot = load_robot(exp_path.parent / exp.robot, [*exp.robot_overrides, *robot_over])
+    heldouts = find_heldouts(exp, exp_path)
     with contextlib.ExitStack() as stack:
-        envs = open_robot(robot, exp, embedded, stack)
-        run_experiment(exp, envs, out, resume=args.resume, evaluators=())
+        envs, learning_phase = open_environments(exp, exp_path, robot_over, embedded, stack)
+        evaluators = make_evaluators(exp, heldouts, envs, out)
+        run_experiment(exp, envs, out, resume=args.resume, evaluators=evaluators, learning_phase=learning_phase)
     print(f"confsm: run folder {out}", flush=True)
     return 0
 
 
-def open_robot(robot: RobotConfig, exp, embedded: bool, stack: contextlib.ExitStack) -> dict:
+def load_experiment_args(args):
+    """(experiment path, experiment config, robot overrides) from `EXPERIMENT.yaml --set ...`."""
+    from confsm.config import load_experiment
+
+    exp_over, robot_over = split_overrides(args.set)
+    exp_path = Path(args.experiment)
+    return exp_path, load_experiment(exp_path, exp_over), robot_over
+
+
+def find_heldouts(exp, exp_path: Path) -> dict:
+    """The tasks' held-out sets for the metrics; none (and a warning) when they were never built."""
+    from confsm.metrics import load_heldouts
+
+    try:
+        return load_heldouts(exp, exp_path)
+    except FileNotFoundError as e:
+        log.warning("no held-out metrics: %s", e)
+        return {}
+
+
+def open_environments(exp, exp_path: Path, robot_over: list[str], embedded: bool, stack: contextlib.ExitStack):
+    """One environment per task, and the context to enter while learning off line; closed with `stack`."""
+    if exp.environment == "planar":
+        from confsm.planar import make_planar_envs
+
+        return make_planar_envs(exp), contextlib.nullcontext
+    robot = load_robot(exp_path.parent / exp.robot, [*exp.robot_overrides, *robot_over])
+    driver_box: list = []
+    envs = open_robot(robot, exp, embedded, stack, driver_box)
+    # Embedded, the world can stand still while Phi and Psi train (nothing needs it, and it would
+    # compete for the CPU); against a separate daemon or a real robot, the robot just holds its pose.
+    paused = getattr(driver_box[0], "paused", None) if driver_box else None
+    return envs, paused or contextlib.nullcontext
+
+
+def cmd_heldout(args) -> int:
+    from confsm.metrics import write_heldouts
+
+    exp_path, exp, robot_over = load_experiment_args(args)
+    with contextlib.ExitStack() as stack:
+        envs, _ = open_environments(exp, exp_path, robot_over, True, stack)
+        for path in write_heldouts(exp, exp_path, envs, progress=lambda m: print(m, file=sys.stderr, flush=True)):
+            print(f"confsm: held-out set {path}", flush=True)
+    return 0
+
+
+def open_robot(
+    robot: RobotConfig, exp, embedded: bool, stack: contextlib.ExitStack, driver_box: list | None = None
+) -> dict:
     """Connect to the robot (starting its side first when embedded); everything closes with `stack`."""
     from confsm.hal_env import HalRobot
     from drivers.can.bus import make_bus
@@ -117,6 +158,8 @@ def open_robot(robot: RobotConfig, exp, embedded: bool, stack: contextlib.ExitSt
     if embedded:
         driver = start_robot_side(robot, session=session)
         stack.callback(driver.stop)
+        if driver_box is not None:
+            driver_box.append(driver)
     bus = make_bus(robot.can.bus)
     stack.callback(bus.shutdown)
     clock = Clock(session, robot.name)
@@ -156,6 +199,21 @@ def build_parser() -> argparse.ArgumentParser:
             "--set", action="append", default=[], metavar="KEY=VALUE", help="override (robot.KEY for the robot config)"
         )
         r.set_defaults(func=func)
+
+    h = sub.add_parser("heldout", help="build an experiment's held-out sets (long random babbling, embedded)")
+    h.add_argument("experiment", help="experiment YAML")
+    h.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override (robot.KEY too)")
+    h.set_defaults(func=cmd_heldout)
+
+    from confsm import compare, report
+
+    for name, module, text in (
+        ("report", report, "write a run's figures (PNG) and report.md"),
+        ("compare", compare, "run experiment arms over seeds and compare them"),
+    ):
+        c = sub.add_parser(name, help=text)
+        module.add_arguments(c)
+        c.set_defaults(func=module.run)
     return p
 
 
