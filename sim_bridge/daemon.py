@@ -15,6 +15,7 @@ paced to `sim.realtime_factor` robot seconds per wall second, or runs unpaced ("
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import signal
 import sys
@@ -39,6 +40,8 @@ log = logging.getLogger("sim_bridge")
 
 DAEMON = "sim"  # liveliness token <robot>/alive/sim
 MAX_LAG = 0.5  # wall s behind schedule before a paced loop stops trying to catch up
+RESUME_MS = 20  # robot ms a resumed world runs before `paused()` returns: fresh encoder broadcasts
+RESUME_WALL = 0.01  # wall s for the host's receiver thread to take them
 
 
 @dataclass
@@ -90,6 +93,9 @@ class SimBridge:
         self.error: BaseException | None = None  # what ended the world loop, if it failed
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._pause = threading.Condition()
+        self._pause_wanted = False
+        self._is_paused = False
 
     # ------------------------------------------------------------ life cycle
 
@@ -107,6 +113,46 @@ class SimBridge:
             return True
         self._thread.join(timeout)
         return not self._thread.is_alive()
+
+    @contextlib.contextmanager
+    def paused(self, timeout: float = 10.0):
+        """Hold the world still (robot time stops) inside the block, as a simulator's pause does.
+
+        The embedded runner pauses while the learner trains off line: nothing needs the world
+        then, and a world running unpaced would compete with the training for the CPU. On leaving,
+        the world runs RESUME_MS of robot time and the host has had a moment to take the fresh
+        encoder broadcasts before the learner reads them again.
+        """
+        if self._thread is None:
+            yield
+            return
+        with self._pause:
+            self._pause_wanted = True
+            if not self._pause.wait_for(lambda: self._is_paused or not self._thread.is_alive(), timeout):
+                raise TimeoutError(f"{self.cfg.name}: world loop did not pause within {timeout} s")
+            resume_at = self.world.ms + RESUME_MS
+        try:
+            yield
+        finally:
+            with self._pause:
+                self._pause_wanted = False
+                self._pause.notify_all()
+            deadline = time.monotonic() + timeout
+            while self.world.ms < resume_at and self._thread.is_alive() and time.monotonic() < deadline:
+                time.sleep(0.001)
+            time.sleep(RESUME_WALL)
+
+    def _hold_if_paused(self) -> bool:
+        """Called by the loop between ticks: block while paused; True if it did (pacing restarts)."""
+        if not self._pause_wanted:
+            return False
+        with self._pause:
+            self._is_paused = True
+            self._pause.notify_all()
+            while self._pause_wanted and not self._stop.is_set():
+                self._pause.wait(0.1)
+            self._is_paused = False
+        return True
 
     def stop(self, timeout: float = 10.0) -> None:
         """End the loop, then undeclare, shut the bus down and close an own session. Idempotent."""
@@ -163,6 +209,8 @@ class SimBridge:
         wall0 = time.monotonic()
         base_wall, base_ms = wall0, world.ms
         while not self._stop.is_set():
+            if self._hold_if_paused():
+                base_wall, base_ms = time.monotonic(), world.ms
             rack.tick(world.time)
             world.step_ms()
             ms, now = world.ms, world.time
