@@ -133,6 +133,41 @@ class ExplorationConfig:
 
 
 @dataclass
+class EvaluationConfig:
+    """Held-out evaluation of one task (all values our choice; the paper has no held-out metric).
+
+    `heldout`: the held-out file, relative to the experiment file; None: `heldout/<robot>_<task>.npz`
+    (`planar_<task>` on the planar arm). Building: `babbling_steps` U-space steps with `seed` (None:
+    3000, or 400 for a settled task, each of whose steps costs up to 2 `settle_steps` more motions),
+    `targets` reaching trials whose start lies `horizon` babbling steps before the target,
+    `prediction_samples` transitions. Evaluating: `steps` closed-loop commands per trial, success
+    within `tolerance` (None: 5 px for a marker state, 2 deg for joint angles), reaching every
+    `every` epochs (and at the last one; each trial step costs robot time), `settle_steps` steps of
+    the settling task after each command of a settled task. The defaults cost 16 x (1 + 4) = 80
+    motions per evaluation: about 7 s wall on the unpaced James simulator, 80 s of robot time.
+    """
+
+    heldout: str | None = None
+    babbling_steps: int | None = None
+    seed: int = 2009
+    targets: int = 16
+    horizon: int = 3
+    prediction_samples: int = 400
+    steps: int = 4
+    tolerance: float | None = None
+    every: int = 1
+    settle_steps: int = 5
+
+    def validate(self) -> None:
+        if min(self.babbling_steps or 1, self.targets, self.horizon, self.prediction_samples, self.steps) < 1:
+            raise ValueError("babbling_steps, targets, horizon, prediction_samples and steps >= 1")
+        if self.every < 1 or self.settle_steps < 1:
+            raise ValueError("every >= 1 and settle_steps >= 1")
+        if self.tolerance is not None and self.tolerance <= 0:
+            raise ValueError("a positive tolerance")
+
+
+@dataclass
 class TaskConfig:
     """One learning process: a motor group (`joints` of `part`, in motor order) and a state."""
 
@@ -147,6 +182,7 @@ class TaskConfig:
     motor: MotorConfig = field(default_factory=MotorConfig)
     confidence: ConfidenceConfig = field(default_factory=ConfidenceConfig)
     exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
 
     @property
     def state_dim(self) -> int:
