@@ -49,7 +49,7 @@ class LoopStats:
     """What the world loop did so far (for tools and logs)."""
 
     robot_time: float = 0.0  # s
-    wall_time: float = 0.0  # s the loop has been running
+    wall_time: float = 0.0  # s the loop has been running (pauses excluded)
     frames: dict[str, int] = field(default_factory=dict)  # published, per camera
     skipped: dict[str, int] = field(default_factory=dict)  # due but not rendered: nobody subscribed
     resyncs: int = 0  # times a paced loop gave up catching up
@@ -209,8 +209,10 @@ class SimBridge:
         wall0 = time.monotonic()
         base_wall, base_ms = wall0, world.ms
         while not self._stop.is_set():
+            held = time.monotonic()
             if self._hold_if_paused():
                 base_wall, base_ms = time.monotonic(), world.ms
+                wall0 += base_wall - held  # paused wall time is not running time
             rack.tick(world.time)
             world.step_ms()
             ms, now = world.ms, world.time
