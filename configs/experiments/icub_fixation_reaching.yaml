@@ -17,6 +17,8 @@
 name: icub_fixation_reaching
 environment: robot
 robot: ../robots/icub.yaml
+# Embedded runs drive the simulator unpaced: the learner paces itself in robot time.
+robot_overrides: ["sim.realtime_factor=max"]
 seed: 0
 epochs: 20
 steps_per_epoch: 30
@@ -35,6 +37,8 @@ tasks:
     steps_per_epoch: 150
     confidence: {kind: global, grid: [4, 4, 4, 4]}
     exploration: {mode: active, goal: fixed, goal_state: [159.5, 119.5, 159.5, 119.5]}
+    # Held-out fixation trials: the hand placed by the arm, the eyes from a pose it was seen from.
+    evaluation: {every: 2}
   reaching:
     part: right_arm
     joints: [r_shoulder_yaw, r_shoulder_pitch, r_elbow]
@@ -48,3 +52,5 @@ tasks:
     steps_per_epoch: 30
     confidence: {kind: global, grid: [6, 6, 6]}
     exploration: {mode: active, goal: uniform}
+    # A reaching trial step is one arm command and up to 5 fixation commands: evaluated every 4 epochs.
+    evaluation: {every: 4}

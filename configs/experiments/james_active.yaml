@@ -5,6 +5,8 @@
 name: james_active
 environment: robot
 robot: ../robots/james.yaml
+# Embedded runs drive the simulator unpaced: the learner paces itself in robot time.
+robot_overrides: ["sim.realtime_factor=max"]
 seed: 0
 epochs: 20
 steps_per_epoch: 30
