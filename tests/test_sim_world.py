@@ -12,6 +12,7 @@ import pytest
 from confsm.vision import MarkerConfig, detect_marker
 from drivers.config import ConfigError
 from drivers.robot import load_robot
+from sim_bridge.models import HIDDEN_FROM_EYES
 from sim_bridge.world import MS, World
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -80,7 +81,7 @@ def test_eye_version_and_vergence_couple_the_pan_joints(model_cache):
 
 @pytest.mark.parametrize("name", sorted(ROBOTS))
 def test_cameras_see_the_marker_where_it_is(name, model_cache):
-    """Rendered marker centroid vs the pinhole projection of its centre (iCub: only if the head shell is hidden)."""
+    """Detected marker centroid vs the pinhole projection of its centre."""
     with make_world(name, model_cache) as w:
         for cam, cfg in w.cfg.cameras.items():
             rgb = w.render(cam)
@@ -89,6 +90,19 @@ def test_cameras_see_the_marker_where_it_is(name, model_cache):
             assert seen is not None, f"{cam} does not see the marker"
             x, y = w.project(cam, w.marker_position())
             assert math.hypot(seen[0] - x, seen[1] - y) < 3.0, (cam, seen, (x, y))
+
+
+def test_icub_eyes_do_not_see_the_inside_of_their_head(model_cache):
+    """Turned far to the right, the left eye would see the head shell and the other eyeball from inside."""
+    with make_world("icub", model_cache) as w:
+        w.joints["eyes_version"].set_desired_position(45.0)
+        settle(w, 800)
+        seen = w.render("left")
+        head = [g for g in range(w.model.ngeom) if w.model.geom_group[g] == HIDDEN_FROM_EYES]
+        assert head, "no geom is hidden from the eyes"
+        w.model.geom_rgba[head, 3] = 0.0  # invisible, whatever the group
+        w._scene_option.geomgroup[HIDDEN_FROM_EYES] = 1
+        assert np.array_equal(seen, w.render("left"))
 
 
 def test_james_marker_follows_shoulder_pitch_and_upper_arm_roll(model_cache):
