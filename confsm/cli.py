@@ -217,7 +217,14 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# The simulator's world loop releases the GIL a thousand times per robot second (every mj_step);
+# with the default 5 ms switch interval each release can cost it a whole interval whenever another
+# thread is busy (measured: mj_step 2.9 us alone, 1.7 ms beside a busy thread, 8 us at 0.1 ms).
+SWITCH_INTERVAL = 0.0002
+
+
 def main(argv: list[str] | None = None) -> int:
+    sys.setswitchinterval(SWITCH_INTERVAL)
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
