@@ -30,7 +30,7 @@ import math
 import subprocess
 import sys
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
@@ -167,58 +167,57 @@ class CliRunner:
 
 
 class InProcessRunner:
-    """Without the CLI's `run`/`heldout` commands: each run in a worker process of its own that composes
-    the environments itself (the planar arm, or the embedded robot through `confsm.cli.open_robot`)
-    and adds the held-out evaluators (development, tests). Its log is the worker's own; runs write
-    no progress."""
+    """Without a `confsm` subprocess: each run in a worker process that composes the environments as
+    `confsm run` does (`confsm.cli.open_environments`: the planar arm, or the embedded robot) and adds
+    the held-out evaluators (development, tests). Runs write no progress and no log."""
 
     parallel = staticmethod(lambda n: ProcessPoolExecutor(n, mp_context=get_context("spawn")))
 
     @staticmethod
-    @contextlib.contextmanager
-    def _envs(cfg, experiment: Path, robot_overrides: list[str]):
-        if cfg.environment == "planar":
-            from confsm.planar import make_planar_envs
-
-            yield make_planar_envs(cfg)
-            return
-        from confsm.cli import open_robot
-        from drivers.robot import load_robot
-
-        robot = load_robot(experiment.parent / cfg.robot, [*cfg.robot_overrides, *robot_overrides])
-        with contextlib.ExitStack() as stack:
-            yield open_robot(robot, cfg, True, stack)
-
-    @classmethod
-    def heldout(cls, experiment: Path, overrides: list[str], log: Path) -> None:
+    def heldout(experiment: Path, overrides: list[str], log: Path) -> None:
+        from confsm.cli import open_environments
         from confsm.config import load_experiment
         from confsm.metrics import write_heldouts
 
         exp_over, robot_over = split_overrides(overrides)
         cfg = load_experiment(experiment, exp_over)
-        with cls._envs(cfg, experiment, robot_over) as envs:
+        with contextlib.ExitStack() as stack:
+            envs, _ = open_environments(cfg, experiment, robot_over, True, stack)
             write_heldouts(cfg, experiment, envs)
 
-    @classmethod
-    def run(cls, spec: RunSpec) -> None:
+    @staticmethod
+    def run(spec: RunSpec) -> None:
+        from confsm.cli import open_environments
         from confsm.experiment import run_experiment
         from confsm.metrics import load_heldouts, make_evaluators
 
         cfg = spec.config()
-        with cls._envs(cfg, spec.experiment, split_overrides(spec.overrides)[1]) as envs:
+        with contextlib.ExitStack() as stack:
+            envs, phase = open_environments(cfg, spec.experiment, split_overrides(spec.overrides)[1], True, stack)
             evaluators = make_evaluators(cfg, load_heldouts(cfg, spec.experiment), envs, spec.out)
             resume = spec.state() == "partial"
-            run_experiment(cfg, envs, spec.out, resume=resume, progress=False, evaluators=evaluators)
+            run_experiment(
+                cfg, envs, spec.out, resume=resume, progress=False, evaluators=evaluators, learning_phase=phase
+            )
 
 
 Runner = CliRunner | InProcessRunner
 
 
-def _run_one(runner, spec: RunSpec) -> tuple[str, int, str]:
+def _run_one(runner, spec: RunSpec, retries: int) -> tuple[str, int, str]:
+    """Run `spec` unless it is done; a failed attempt is resumed from its last checkpoint up to
+    `retries` times. Returns (arm, seed, what happened); a failure is reported, not raised (the
+    message is plain text: a worker's exception need not survive pickling)."""
     if spec.state() == "done":
         return spec.arm, spec.seed, "kept"
-    runner.run(spec)
-    return spec.arm, spec.seed, "ran"
+    errors = []
+    for _ in range(retries + 1):
+        try:
+            runner.run(spec)
+            return spec.arm, spec.seed, "ran" + (f" (after {len(errors)} failed attempt(s))" if errors else "")
+        except Exception as e:  # noqa: BLE001 - any failure of one run must not stop the others
+            errors.append(f"{type(e).__name__}: {e}")
+    return spec.arm, spec.seed, "failed: " + " | ".join(errors)
 
 
 def split_overrides(items: Sequence[str]) -> tuple[list[str], list[str]]:
@@ -326,6 +325,7 @@ def compare(
     reference: str | None = None,
     budget_epoch: int | None = None,
     progress: Callable[[str], None] = print,
+    retries: int = 1,
 ) -> dict[str, Any]:
     """Run (or keep) every arm x seed, then write the curves, samples-to-threshold, tests and compare.md."""
     from confsm.config import load_experiment
@@ -360,10 +360,21 @@ def compare(
             runner.heldout(exp, extra, out / "logs" / f"heldout_{Path(exp).stem}.log")
     progress(f"{len(specs)} runs ({len(arms)} arms x {len(seeds)} seeds), {jobs} at a time")
     with runner.parallel(jobs) as pool:
-        for arm, seed, what in (f.result() for f in [pool.submit(_run_one, runner, s) for s in specs]):
+        futures = [pool.submit(_run_one, runner, s, retries) for s in specs]
+        outcome = {}
+        for f in as_completed(futures):
+            arm, seed, what = f.result()
+            outcome[(arm, seed)] = what
             progress(f"{arm} seed {seed}: {what}")
-    results = analyse(specs, ref, budget_epoch)
-    write_outputs(results, specs, out)
+    failed = {k: v for k, v in outcome.items() if v.startswith("failed")}
+    done = [s for s in specs if (s.arm, s.seed) not in failed]
+    if not any(s.arm == ref for s in done):
+        raise RuntimeError(f"every run of the reference arm {ref} failed: {failed}")
+    results = analyse(done, ref, budget_epoch)
+    results["failed"] = [
+        {"arm": a, "seed": s, "error": e.removeprefix("failed: ")} for (a, s), e in sorted(failed.items())
+    ]
+    write_outputs(results, done, out)
     return results
 
 
@@ -537,6 +548,9 @@ def write_outputs(res: dict, specs: Sequence[RunSpec], out: Path) -> None:
                     )
         md += ["", "Learning curves:", ""]
         md += [f"![{p.stem}]({p.name})" for p in figs if p.name.startswith(f"curves_{task}_")]
+    if res.get("failed"):
+        md += ["", "## Failed runs (left out above; `confsm compare` again resumes them)", ""]
+        md += [f"- {f['arm']} seed {f['seed']}: {f['error']}" for f in res["failed"]]
     md += ["", f"Side-by-side report of each arm's first seed: [{report.relative_to(out)}]({report.relative_to(out)})"]
     (out / "compare.md").write_text("\n".join(md) + "\n")
     (out / "compare.json").write_text(json.dumps(res, indent=1))
@@ -558,6 +572,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reference", help="arm whose final reaching error is the threshold (default passive/random)")
     p.add_argument("--budget-epoch", type=int, help="epoch of the paired test (default: the last)")
     p.add_argument("--timeout", type=float, help="wall seconds per run before it is killed")
+    p.add_argument("--retries", type=int, default=1, help="resumes of a failed run before it counts as failed")
     p.add_argument(
         "--in-process", action="store_true", help="planar experiments only: run without the confsm CLI (development)"
     )
@@ -568,7 +583,16 @@ def run(args: argparse.Namespace) -> int:
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     runner = InProcessRunner() if args.in_process else CliRunner(args.timeout)
     res = compare(
-        args.experiment, arms, seeds, args.out, runner, args.jobs, args.set, args.reference, args.budget_epoch
+        args.experiment,
+        arms,
+        seeds,
+        args.out,
+        runner,
+        args.jobs,
+        args.set,
+        args.reference,
+        args.budget_epoch,
+        retries=args.retries,
     )
     print(f"confsm compare: {Path(args.out) / 'compare.md'}", flush=True)
     for task, tr in res["tasks"].items():
@@ -579,7 +603,9 @@ def run(args: argparse.Namespace) -> int:
                 f"(mean) {_f(v['curve'], 4)}, ratio {_f(v['ratio_reference_over_arm'])}; "
                 f"(median) {_f(med['curve'], 4)}, ratio {_f(med['ratio_reference_over_arm'])}"
             )
-    return 0
+    for f in res["failed"]:
+        print(f"  FAILED {f['arm']} seed {f['seed']}: {f['error']}", file=sys.stderr)
+    return 1 if res["failed"] else 0
 
 
 def main(argv: list[str] | None = None) -> int:

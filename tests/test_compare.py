@@ -145,6 +145,42 @@ def test_comparison_keeps_finished_runs(comparison):
     assert again["tasks"]["reach"]["threshold_mean"] == res["tasks"]["reach"]["threshold_mean"]
 
 
+class _FlakyRunner(InProcessRunner):
+    """Fails seed 1's first attempt of every arm, and every attempt of literal seed 0."""
+
+    parallel = staticmethod(lambda n: __import__("concurrent.futures").futures.ThreadPoolExecutor(n))
+
+    def __init__(self):
+        self.attempts: dict = {}
+
+    def run(self, spec):
+        n = self.attempts[spec.arm, spec.seed] = self.attempts.get((spec.arm, spec.seed), 0) + 1
+        if (spec.arm, spec.seed) == ("literal", 0) or (spec.seed == 1 and n == 1):
+            raise OSError(f"motion timed out ({spec.arm} {spec.seed} attempt {n})")
+        super().run(spec)
+
+
+def test_a_failed_run_is_retried_then_reported(tmp_path):
+    exp = tmp_path / "planar.yaml"
+    shutil.copy(PLANAR, exp)
+    (tmp_path / "heldout").mkdir()
+    shutil.copy(ROOT / "configs/experiments/heldout/planar_reach.npz", tmp_path / "heldout")
+    log, runner = [], _FlakyRunner()
+    res = compare(exp, parse_arms("passive,literal", exp), [0, 1], tmp_path / "out", runner, jobs=1,
+                  extra=["epochs=1", "steps_per_epoch=5", "iterations=20"], progress=log.append)  # fmt: skip
+    assert res["failed"] == [
+        {
+            "arm": "literal",
+            "seed": 0,
+            "error": "OSError: motion timed out (literal 0 attempt 1) | "
+            "OSError: motion timed out (literal 0 attempt 2)",
+        }  # fmt: skip
+    ]
+    assert "passive seed 1: ran (after 1 failed attempt(s))" in log
+    assert res["tasks"]["reach"]["tests"]["heldout_reach_error"]["literal"]["seeds"] == [1]
+    assert "## Failed runs" in (tmp_path / "out" / "compare.md").read_text()
+
+
 def test_run_states(tmp_path, comparison):
     base = comparison[0]
     done = base / "out" / "runs" / "passive" / "seed_0"
@@ -160,9 +196,18 @@ def test_cli_runner_runs_confsm_run_in_a_subprocess(tmp_path):
     CliRunner(timeout=240).run(spec)
     lines = [json.loads(x) for x in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
     assert [m["epoch"] for m in lines] == [0, 1, 2] and spec.state() == "done"
+    assert lines[-1]["tasks"]["reach"]["heldout_reach_error"] > 0  # the committed planar held-out set
     assert "confsm.cli run" in spec.log.read_text()
     cfg = (tmp_path / "r" / "config.yaml").read_text()
     assert "seed: 4" in cfg
+
+
+def test_cli_runner_builds_held_out_sets(tmp_path):
+    exp = tmp_path / "planar.yaml"
+    shutil.copy(PLANAR, exp)
+    CliRunner(timeout=240).heldout(exp, ["tasks.reach.evaluation.babbling_steps=300"], tmp_path / "h.log")
+    with np.load(tmp_path / "heldout" / "planar_reach.npz") as z:
+        assert json.loads(str(z["meta"]))["babbling_steps"] == 300
 
 
 def test_cli_runner_reports_a_failed_run(tmp_path):
