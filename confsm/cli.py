@@ -177,6 +177,10 @@ def cmd_learn(args) -> int:
     return run_learner(args, embedded=False)
 
 
+def add_set(p: argparse.ArgumentParser, text: str = "override a config value (robot.KEY for the robot config)"):
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=text)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="confsm", description=__doc__.splitlines()[0])
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -184,7 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("sim", help="run a robot's side (a simulator daemon) from its robot config")
     s.add_argument("robot", help="robot YAML, e.g. configs/robots/james.yaml")
-    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value")
+    add_set(s, "override a config value")
     s.set_defaults(func=cmd_sim)
 
     for name, func, text in (
@@ -195,14 +199,12 @@ def build_parser() -> argparse.ArgumentParser:
         r.add_argument("experiment", help="experiment YAML, e.g. configs/experiments/james_active.yaml")
         r.add_argument("--out", help="run folder (default runs/<name>-<time>)")
         r.add_argument("--resume", action="store_true", help="continue the run in --out from its store")
-        r.add_argument(
-            "--set", action="append", default=[], metavar="KEY=VALUE", help="override (robot.KEY for the robot config)"
-        )
+        add_set(r)
         r.set_defaults(func=func)
 
     h = sub.add_parser("heldout", help="build an experiment's held-out sets (long random babbling, embedded)")
     h.add_argument("experiment", help="experiment YAML")
-    h.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override (robot.KEY too)")
+    add_set(h)
     h.set_defaults(func=cmd_heldout)
 
     from confsm import compare, report

@@ -21,19 +21,9 @@ from drivers.camera import (
     parse_header,
 )
 from drivers.camera_config import CameraConfig
-from drivers.zenoh_session import ZenohConfig, open_session
 
 ROBOT = "testbot"
 W, H = 320, 240
-
-
-@pytest.fixture
-def session(zenoh_endpoint):
-    s = open_session(ZenohConfig(listen=[zenoh_endpoint]))
-    try:
-        yield s
-    finally:
-        s.close()
 
 
 @pytest.fixture
@@ -187,7 +177,8 @@ def test_on_demand_subscriber_matches_only_while_waiting(session):
             while not stop.wait(0.001):
                 stamp += 1.0
                 if pub.subscribed:
-                    published.append(pub.publish(pattern(len(published) + 1, W, H), stamp))
+                    published.append(stamp)  # before publishing: the frame may arrive before publish returns
+                    pub.publish(pattern(len(published), W, H), stamp)
 
         thread = threading.Thread(target=camera)
         thread.start()

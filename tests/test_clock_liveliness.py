@@ -16,15 +16,6 @@ ROBOT = "testbot"
 
 
 @pytest.fixture
-def session(zenoh_endpoint):
-    s = open_session(ZenohConfig(listen=[zenoh_endpoint]))
-    try:
-        yield s
-    finally:
-        s.close()
-
-
-@pytest.fixture
 def proc(zenoh_endpoint, session):
     p = Proc(zenoh_endpoint, ROBOT)
     try:
