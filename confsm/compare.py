@@ -27,8 +27,10 @@ import argparse
 import contextlib
 import json
 import math
+import signal
 import subprocess
 import sys
+import threading
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -134,6 +136,16 @@ class CliRunner:
 
     def __init__(self, timeout: float | None = None):
         self.timeout = timeout
+        self._live: set[subprocess.Popen] = set()
+        self._lock = threading.Lock()
+        self._stopped = False
+
+    def stop(self) -> None:
+        """Kill the runs in flight and start no more (the comparison was interrupted); they resume next time."""
+        with self._lock:
+            self._stopped = True
+            for proc in self._live:
+                proc.kill()
 
     def _call(self, args: list[str], log: Path) -> None:
         log.parent.mkdir(parents=True, exist_ok=True)
@@ -141,7 +153,11 @@ class CliRunner:
         with open(log, "ab") as f:
             f.write(("$ " + " ".join(cmd) + "\n").encode())
             f.flush()
-            proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+            with self._lock:
+                if self._stopped:
+                    raise RuntimeError("the comparison was interrupted")
+                proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+                self._live.add(proc)
             try:
                 rc = proc.wait(self.timeout)
             except subprocess.TimeoutExpired:
@@ -150,10 +166,12 @@ class CliRunner:
                 if proc.poll() is None:
                     proc.kill()
                     proc.wait()
+                with self._lock:
+                    self._live.discard(proc)
         if rc != 0:
-            tail = log.read_text(errors="replace").splitlines()[-15:]
+            lines = [x for x in log.read_text(errors="replace").splitlines() if x.strip()]
             why = "timed out" if rc is None else f"exit status {rc}"
-            raise RuntimeError(f"{' '.join(cmd)}: {why}; {log}:\n" + "\n".join(tail))
+            raise RuntimeError(f"confsm {args[0]} {why} ({log}): {lines[-1] if lines else 'no output'}")
 
     def heldout(self, experiment: Path, overrides: list[str], log: Path) -> None:
         self._call(["heldout", str(experiment), *[a for o in overrides for a in ("--set", o)]], log)
@@ -172,6 +190,10 @@ class InProcessRunner:
     the held-out evaluators (development, tests). Runs write no progress and no log."""
 
     parallel = staticmethod(lambda n: ProcessPoolExecutor(n, mp_context=get_context("spawn")))
+
+    @staticmethod
+    def stop() -> None:
+        """Nothing to do: the pool's worker processes end with it."""
 
     @staticmethod
     def heldout(experiment: Path, overrides: list[str], log: Path) -> None:
@@ -359,13 +381,19 @@ def compare(
             progress(f"building the held-out sets of {exp} ({', '.join(missing)})")
             runner.heldout(exp, extra, out / "logs" / f"heldout_{Path(exp).stem}.log")
     progress(f"{len(specs)} runs ({len(arms)} arms x {len(seeds)} seeds), {jobs} at a time")
+    outcome = {}
     with runner.parallel(jobs) as pool:
         futures = [pool.submit(_run_one, runner, s, retries) for s in specs]
-        outcome = {}
-        for f in as_completed(futures):
-            arm, seed, what = f.result()
-            outcome[(arm, seed)] = what
-            progress(f"{arm} seed {seed}: {what}")
+        try:
+            for f in as_completed(futures):
+                arm, seed, what = f.result()
+                outcome[(arm, seed)] = what
+                progress(f"{arm} seed {seed}: {what}")
+        except BaseException:  # interrupted: no new runs, and none left running
+            for f in futures:
+                f.cancel()
+            runner.stop()
+            raise
     failed = {k: v for k, v in outcome.items() if v.startswith("failed")}
     done = [s for s in specs if (s.arm, s.seed) not in failed]
     if not any(s.arm == ref for s in done):
@@ -579,6 +607,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # SIGTERM as Ctrl-C, so that the runs in flight are killed, not orphaned.
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     arms = parse_arms(args.arms, args.experiment)
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     runner = InProcessRunner() if args.in_process else CliRunner(args.timeout)

@@ -2,7 +2,12 @@
 
 import itertools
 import json
+import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -214,3 +219,39 @@ def test_cli_runner_reports_a_failed_run(tmp_path):
     spec = RunSpec("passive", 0, tmp_path / "missing.yaml", [], tmp_path / "r", tmp_path / "r.log")
     with pytest.raises(RuntimeError, match="exit status"):
         CliRunner(timeout=120).run(spec)
+
+
+def _processes_mentioning(text: str) -> list[int]:
+    found = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if text in (d / "cmdline").read_bytes().decode(errors="replace"):
+                    found.append(int(d.name))
+            except OSError:
+                continue
+    return found
+
+
+def test_sigterm_kills_the_runs_in_flight(tmp_path):
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "confsm.cli", "compare", str(PLANAR), "--arms", "passive,literal", "--seeds", "2",
+           "--out", str(out), "--set", "iterations=200000"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and len(_processes_mentioning(f"{out}/runs/")) < 2:
+            time.sleep(0.2)
+        assert len(_processes_mentioning(f"{out}/runs/")) == 2  # two runs in flight
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(60) != 0
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and _processes_mentioning(f"{out}/runs/"):
+            time.sleep(0.2)
+        assert _processes_mentioning(f"{out}/runs/") == []
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for pid in _processes_mentioning(f"{out}/runs/"):
+            os.kill(pid, signal.SIGKILL)
