@@ -146,7 +146,7 @@ def open_robot(
     robot: RobotConfig, exp, embedded: bool, stack: contextlib.ExitStack, driver_box: list | None = None
 ) -> dict:
     """Connect to the robot (starting its side first when embedded); everything closes with `stack`."""
-    from confsm.hal_env import HalRobot
+    from confsm.hal_env import HalRobot, HalTimeouts
     from drivers.can.bus import make_bus
     from drivers.clock import Clock
 
@@ -162,9 +162,10 @@ def open_robot(
             driver_box.append(driver)
     bus = make_bus(robot.can.bus)
     stack.callback(bus.shutdown)
-    clock = Clock(session, robot.name)
+    timeouts = HalTimeouts()
+    clock = Clock(session, robot.name, first_timeout=timeouts.connect)  # the robot side may still be starting
     stack.callback(clock.close)
-    hal = HalRobot(robot, session, bus, clock)
+    hal = HalRobot(robot, session, bus, clock, timeouts)
     stack.callback(hal.close)
     return {name: hal.environment(exp, name) for name in exp.tasks}
 

@@ -9,6 +9,7 @@ Nothing here knows whether a simulator or a real robot answers.
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,7 +18,7 @@ from confsm.config import ExperimentConfig, TaskConfig
 from confsm.env import Transition
 from confsm.vision import MarkerConfig, detect_marker
 from drivers.camera import CameraSubscriber
-from drivers.can.motion_control import MotionControl
+from drivers.can.motion_control import MotionControl, MotionControlError
 from drivers.config import from_dict
 from drivers.robot import RobotConfig
 
@@ -29,11 +30,19 @@ CLIP_TOLERANCE_DEG = 1e-6
 
 @dataclass
 class HalTimeouts:
-    """Wall-clock bounds on waiting for the robot (our choice; a real robot answers well within them)."""
+    """Wall-clock bounds on waiting for the robot (our choice; a real robot answers well within them).
+
+    A simulator on a loaded machine can fall behind wall time, hence replies and encoder
+    broadcasts get seconds rather than MotionControl's hardware defaults; `connect` bounds the
+    wait for a robot side that is still starting (its clock and every board of a part).
+    """
 
     motion: float = 10.0
     frame: float = 5.0
     clock: float = 30.0
+    reply: float = 2.0
+    encoders: float = 2.0
+    connect: float = 60.0
 
 
 class MarkerState:
@@ -129,7 +138,24 @@ class HalRobot:
         if name not in self.motion:
             if name not in self.robot.can.parts:
                 raise KeyError(f"robot {self.robot.name} has no part {name!r} (parts: {sorted(self.robot.can.parts)})")
-            mc = MotionControl(name, self.robot.can.parts[name].joints, self.bus, clock=self.clock.now).open()
+            t = self.timeouts
+            mc = MotionControl(
+                name,
+                self.robot.can.parts[name].joints,
+                self.bus,
+                clock=self.clock.now,
+                reply_timeout=t.reply,
+                stale_after=t.encoders,
+            ).open()
+            # Ask again every half second: boards still booting miss a single discovery frame.
+            found: dict = {}
+            deadline = time.monotonic() + t.connect
+            while not set(mc.boards) <= set(found) and time.monotonic() < deadline:
+                found |= mc.discover(timeout=0.5)
+            missing = sorted(set(mc.boards) - set(found))
+            if missing:
+                mc.close()
+                raise MotionControlError(name, None, f"boards {missing} did not answer discovery within {t.connect} s")
             mc.set_control_mode("position")
             self.motion[name] = mc
         return self.motion[name]
