@@ -126,7 +126,8 @@ class RunSpec:
             lines = [json.loads(x) for x in m.read_text().splitlines() if x.strip()]
             if lines and lines[-1]["epoch"] >= self.config().epochs:
                 return "done"
-        return "partial" if latest_checkpoint(self.out / "checkpoints") else "new"
+        started = (self.out / "samples.sqlite").exists() or latest_checkpoint(self.out / "checkpoints")
+        return "partial" if started else "new"
 
 
 class CliRunner:

@@ -193,6 +193,10 @@ def test_run_states(tmp_path, comparison):
     assert spec.state() == "done"
     assert RunSpec("passive", 0, PLANAR, ["epochs=5", *TINY[1:]], done, tmp_path / "log").state() == "partial"
     assert RunSpec("passive", 0, PLANAR, TINY, tmp_path / "nothing", tmp_path / "log").state() == "new"
+    killed = tmp_path / "killed"  # before its first checkpoint: only the store
+    killed.mkdir()
+    (killed / "samples.sqlite").write_bytes(b"")
+    assert RunSpec("passive", 0, PLANAR, TINY, killed, tmp_path / "log").state() == "partial"
 
 
 def test_cli_runner_runs_confsm_run_in_a_subprocess(tmp_path):
