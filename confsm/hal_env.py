@@ -40,8 +40,8 @@ class HalTimeouts:
     motion: float = 10.0
     frame: float = 5.0
     clock: float = 30.0
-    reply: float = 2.0
-    encoders: float = 2.0
+    reply: float = 10.0
+    encoders: float = 10.0
     connect: float = 60.0
 
 
