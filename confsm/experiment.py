@@ -25,6 +25,7 @@ from the checkpoint, so a resumed run is not step-for-step identical to an unint
 
 from __future__ import annotations
 
+import fcntl
 import io
 import json
 import math
@@ -55,12 +56,13 @@ from drivers import config as _config
 
 Evaluator = Callable[[TaskLearner, Environment, int], Mapping[str, Any]]
 
-STORE, CHECKPOINTS, METRICS, CONFIDENCE, CONFIG = (
+STORE, CHECKPOINTS, METRICS, CONFIDENCE, CONFIG, LOCK = (
     "samples.sqlite",
     "checkpoints",
     "metrics.jsonl",
     "confidence.npz",
     "config.yaml",
+    ".lock",
 )
 
 
@@ -104,11 +106,18 @@ class _Run:
             n: {"epochs": [], "control": [], "prediction": []} for n in cfg.tasks
         }
         self.store: SampleStore | None = None
+        self.lock = None  # the open run-folder lock file
 
     # --- start or resume ---------------------------------------------------------------------
     def open(self, resume: bool) -> tuple[int, dict[str, int]]:
         """Returns the first epoch to run and, per task, the steps of it already stored."""
         (self.out / CHECKPOINTS).mkdir(parents=True, exist_ok=True)
+        # One writer per run folder: a second process resuming the same run would interleave its steps.
+        self.lock = open(self.out / LOCK, "w")  # noqa: SIM115 (held for the run's life)
+        try:
+            fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RuntimeError(f"{self.out} is in use by another process") from None
         cfg_file = self.out / CONFIG
         ckpt = latest_checkpoint(self.out / CHECKPOINTS) if resume else None
         store_exists = (self.out / STORE).exists()
@@ -304,3 +313,5 @@ def run_experiment(
         torch.set_num_threads(threads)
         if run.store is not None:
             run.store.close()
+        if run.lock is not None:
+            run.lock.close()

@@ -193,3 +193,17 @@ def test_paper_values_are_the_defaults():
     ex = t.exploration
     assert not ex.score_only_u_space and not ex.skip_clipped and ex.give_up_after_clipped == 0
     assert load_experiment(ROOT / "configs/experiments/james_passive.yaml").tasks["reach"].exploration.mode == "passive"
+
+
+def test_a_run_folder_has_one_writer(tmp_path):
+    """A second process resuming a run that is still going would interleave its steps: it is refused."""
+    import fcntl
+
+    from confsm.experiment import LOCK
+
+    tmp_path.mkdir(exist_ok=True)
+    with open(tmp_path / LOCK, "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a running confsm would hold it
+        cfg = load_experiment(PLANAR, ["epochs=1", "steps_per_epoch=2", "iterations=1"])
+        with pytest.raises(RuntimeError, match="in use by another process"):
+            run_experiment(cfg, make_planar_envs(cfg), tmp_path, progress=False)
