@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import io
 import json
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -170,11 +170,19 @@ def write_heldouts(
     experiment_path: str | Path,
     envs: Mapping[str, Environment],
     progress: Callable[[str], None] | None = None,
+    tasks: Sequence[str] | None = None,
 ) -> list[Path]:
-    """`confsm heldout EXPERIMENT.yaml`: build every task's held-out set on `envs` and save it beside the
-    experiment file. The babbling takes its seeds from `evaluation.seed`, not from the experiment's
-    seed; on the planar arm (noise-free by default) the environments' own seed does not matter."""
-    return save_heldouts(cfg, experiment_path, build_heldouts(cfg, envs, progress))
+    """`confsm heldout EXPERIMENT.yaml`: build the held-out sets of `tasks` (default: all) on `envs` and
+    save each beside the experiment file as soon as it is built. The babbling takes its seeds from
+    `evaluation.seed`, not from the experiment's seed; on the planar arm (noise-free by default) the
+    environments' own seed does not matter."""
+    paths = []
+
+    def save(name: str, ho: HeldOut) -> None:
+        paths.extend(save_heldouts(cfg, experiment_path, {name: ho}))
+
+    build_heldouts(cfg, envs, progress, tasks, on_built=save)
+    return paths
 
 
 # --- settling (a state moved by another task's fixed-goal controller) -------------------------
@@ -413,9 +421,14 @@ def build_heldout(env: Environment, task: TaskConfig, n_samples: int, seed: int,
 
 
 def build_heldouts(
-    cfg: ExperimentConfig, envs: Mapping[str, Environment], progress: Callable[[str], None] | None = None
+    cfg: ExperimentConfig,
+    envs: Mapping[str, Environment],
+    progress: Callable[[str], None] | None = None,
+    tasks: Sequence[str] | None = None,
+    on_built: Callable[[str, HeldOut], None] | None = None,
 ) -> dict[str, HeldOut]:
-    """Every task's held-out set, each from its own babbling run (`evaluation.babbling_steps`, `.seed`).
+    """The held-out sets of `tasks` (default: all), each from its own babbling run
+    (`evaluation.babbling_steps`, `.seed`); `on_built(name, heldout)` is called as each is done.
 
     A settled task (iCub reaching) babbles with its state settled by a `BroydenServo` of its settler;
     the settler (iCub fixation) babbles while the settled task's joints take a U-space step every
@@ -423,10 +436,15 @@ def build_heldouts(
     """
     say = progress or (lambda _msg: None)
     settled = settlers(cfg)
+    unknown = set(tasks or ()) - set(cfg.tasks)
+    if unknown:
+        raise ValueError(f"no task(s) {sorted(unknown)} in {cfg.name}")
     home = {n: e.joint_positions() for n, e in envs.items()}
     out: dict[str, HeldOut] = {}
     try:
         for name, task in cfg.tasks.items():
+            if tasks is not None and name not in tasks:
+                continue
             ev = evaluation_config(task)
             rng = np.random.default_rng([ev.seed, list(cfg.tasks).index(name)])
             n_babble = ev.babbling_steps or (400 if name in settled else 3000)
@@ -472,6 +490,8 @@ def build_heldouts(
             meta = {"seed": ev.seed, "settled_by": settled.get(name)}
             ho = _heldout_from(name, task, b, rng, meta, None if fixed else ev.targets)
             out[name] = _servo_checked(ho, env, task, others, ev.targets) if fixed else ho
+            if on_built is not None:
+                on_built(name, out[name])
             say(f"held-out set for {name}: {int(out[name].meta['seen'])} states seen, {len(out[name].targets)} trials")
     finally:
         for n, e in envs.items():

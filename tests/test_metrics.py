@@ -27,6 +27,7 @@ from confsm.metrics import (
     save_heldouts,
     settlers,
     state_distance,
+    write_heldouts,
 )
 from confsm.planar import PlanarArm, make_planar_envs
 
@@ -243,3 +244,14 @@ def test_settling_task_must_come_first():
     cfg.tasks = {"reaching": cfg.tasks["reaching"], "fixation": cfg.tasks["fixation"]}
     with pytest.raises(ValueError, match="before reaching"):
         make_evaluators(cfg, {"reaching": HeldOut("reaching", *[np.zeros((1, 3))] * 7)}, {})
+
+
+def test_heldouts_are_saved_as_they_are_built(tmp_path, head_setup):
+    cfg, _, envs = head_setup
+    exp = tmp_path / "icub.yaml"
+    exp.write_text(ICUB.read_text())
+    with pytest.raises(ValueError, match="no task"):
+        build_heldouts(cfg, envs, tasks=["nope"])
+    paths = write_heldouts(cfg, exp, envs, tasks=["fixation"])
+    assert paths == [tmp_path / "heldout" / "icub_fixation.npz"] and paths[0].exists()
+    assert not (tmp_path / "heldout" / "icub_reaching.npz").exists()
