@@ -60,7 +60,6 @@ ARMS: dict[str, dict[str, Any]] = {
 # (key, title, lower is better)
 METRICS = [
     ("heldout_reach_error", "held-out reaching error", True),
-    ("heldout_reach_first_error", "reaching error after the first command", True),
     ("heldout_reach_success", "reaching success rate", False),
     ("heldout_prediction_error", "held-out prediction error", True),
     ("heldout_coverage", "coverage (reachable cells visited)", False),
@@ -68,7 +67,7 @@ METRICS = [
     ("control_confidence", "mean control confidence (map)", False),
     ("s_space_share", "S-space share of the epoch's steps", False),
 ]
-TESTED = ["heldout_reach_error", "heldout_reach_first_error", "heldout_prediction_error", "heldout_coverage"]
+TESTED = ["heldout_reach_error", "heldout_prediction_error", "heldout_coverage"]
 
 
 @dataclass

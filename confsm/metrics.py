@@ -507,14 +507,12 @@ class Trials:
     targets: np.ndarray
     paths: np.ndarray
     final_error: np.ndarray
-    first_error: np.ndarray
     start_error: np.ndarray
     lost: np.ndarray
 
     def summary(self, tol: float) -> dict[str, float]:
         return {
             "heldout_reach_error": float(self.final_error.mean()),
-            "heldout_reach_first_error": float(self.first_error.mean()),
             "heldout_reach_median": float(np.median(self.final_error)),
             "heldout_reach_success": float(((self.final_error <= tol) & ~self.lost).mean()),
             "heldout_reach_lost": float(self.lost.mean()),
@@ -540,7 +538,7 @@ def reach_trials(
     scene_envs = scene_envs or {}
     n, ns = len(ho.targets), ho.targets.shape[1]
     paths = np.full((n, steps + 1, ns), np.nan)
-    final, first, start, lost = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, bool)
+    final, start, lost = np.zeros(n), np.zeros(n), np.zeros(n, bool)
     for i, target in enumerate(ho.targets):
         for name, e in scene_envs.items():
             e.move_to(ho.scene[name][i])
@@ -566,9 +564,8 @@ def reach_trials(
         ref = ho.start_s[i] if not got else got[0]
         start[i] = float(dist(ref, target))
         final[i] = float(dist(got[-1], target)) if got else start[i]
-        first[i] = float(dist(seen[1], target)) if len(seen) > 1 and seen[1] is not None else final[i]
         lost[i] = seen[-1] is None
-    return Trials(ho.targets.copy(), paths, final, first, start, lost)
+    return Trials(ho.targets.copy(), paths, final, start, lost)
 
 
 def prediction_errors(phi: Model, ho: HeldOut, dist) -> np.ndarray:
@@ -679,7 +676,6 @@ class HeldOutEvaluator:
                 targets=trials.targets,
                 paths=trials.paths,
                 final_error=trials.final_error,
-                first_error=trials.first_error,
                 start_error=trials.start_error,
                 lost=trials.lost,
             )

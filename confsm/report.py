@@ -36,7 +36,6 @@ from confsm.store import SampleStore  # noqa: E402
 
 HELDOUT_CURVES = [
     ("heldout_reach_error", "held-out reaching error"),
-    ("heldout_reach_first_error", "reaching error, first command"),
     ("heldout_reach_success", "reaching success rate"),
     ("heldout_prediction_error", "held-out prediction error"),
     ("heldout_coverage", "coverage (reachable cells visited)"),
@@ -242,7 +241,7 @@ def fig_heldout(runs: Sequence[Run], task: str, path: Path) -> Path | None:
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("samples", fontsize=8)
         ax.tick_params(labelsize=7)
-        if key in ("heldout_reach_error", "heldout_reach_first_error", "heldout_prediction_error"):
+        if key in ("heldout_reach_error", "heldout_prediction_error"):
             ax.set_yscale("log")
         else:
             ax.set_ylim(0, 1.02)

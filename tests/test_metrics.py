@@ -94,7 +94,6 @@ def test_perfect_inverse_model_reaches_every_target(planar):
     _, psi = perfect_models(arm)
     tr = reach_trials(arm, psi, ho, steps=4, box=command_box(task), dist=state_distance(task))
     assert tr.final_error.max() < 0.05  # pixels
-    assert np.all(tr.first_error < tr.start_error)
     s = tr.summary(5.0)
     assert s["heldout_reach_success"] == 1.0 and s["heldout_reach_lost"] == 0.0
     assert s["heldout_reach_start_error"] > 10.0  # the trials do have somewhere to go
@@ -106,7 +105,6 @@ def test_zero_model_scores_the_start_to_target_distance(planar):
     expected = np.linalg.norm(ho.targets - ho.start_s, axis=1)  # noise-free arm: the start is seen as built
     np.testing.assert_allclose(tr.final_error, expected, atol=1e-9)
     np.testing.assert_allclose(tr.start_error, expected, atol=1e-9)
-    np.testing.assert_allclose(tr.first_error, expected, atol=1e-9)
     assert np.isfinite(tr.paths).all()  # nothing moved, nothing lost
 
 
