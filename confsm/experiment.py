@@ -251,13 +251,15 @@ class _Run:
 
     def report(self, line: dict) -> None:
         for name, m in line["tasks"].items():
+            # metrics.jsonl stores NaN as null (e.g. confidence of a task that had no valid sample)
+            m = {k: float("nan") if v is None else v for k, v in m.items()}
             us = m["us_per_iteration"]
             self.progress.line(
                 f"epoch {line['epoch']:3d}/{self.cfg.epochs} {name}: samples {m['samples']} "
                 f"(valid {m['valid_samples']}), S-space {m['s_space_steps']}/{m['epoch_steps']}, "
                 f"C control {m['control_confidence']:.3f} prediction {m['prediction_confidence']:.3f}, "
                 f"coverage {m['confidence_coverage']:.2f}, visited {m['visited_coverage']:.2f}"
-                + (f", learn {us:.0f} us/it" if us else "")
+                + (f", learn {us:.0f} us/it" if us == us and us else "")
                 + f"  [{line['wall_time']:.1f} s]"
             )
 
