@@ -170,9 +170,9 @@ class ZenohBus(can.BusABC):
 
     :param channel: bus name; frames travel on `can/<channel>/frames`.
     :param port: loopback rendezvous port (default: derived from the channel name).
-    :param listen: Zenoh endpoints to listen on (e.g. `tcp/0.0.0.0:7448` for other hosts to
-        connect to); with `connect` or `zenoh_config` it replaces the rendezvous.
-    :param connect: Zenoh endpoints to connect to (e.g. `tcp/10.0.0.5:7448`).
+    :param listen: Zenoh endpoints to listen on (`tcp/<this host's address>:PORT` for other hosts
+        to connect to); with `connect` or `zenoh_config` it replaces the rendezvous.
+    :param connect: Zenoh endpoints to connect to (`tcp/<robot host's address>:PORT`).
     :param zenoh_config: a Zenoh config file path or JSON5 text, used as is except that
         multicast scouting stays off unless the config sets it.
     :param receive_own_messages: also receive the frames this bus sends (as `is_rx=False`).
