@@ -24,3 +24,6 @@ tasks:
     confidence: {kind: map, grid: [8, 8]}
     # The paper's literal James rule: s* = the most confident neighbouring cell.
     exploration: {mode: active, goal: most_confident_neighbour}
+    # Held-out reaching every 5 epochs (0, 5, ..., 20, the epochs of Fig. 5): each evaluation is 80
+    # motions of robot time; `--set tasks.reach.evaluation.every=1` for finer learning curves.
+    evaluation: {every: 5}

@@ -25,3 +25,6 @@ tasks:
     confidence: {kind: map, grid: [8, 8]}
     # What the paper's next sentence describes: s* = the least confident neighbouring cell; no fixes.
     exploration: {mode: active, goal: least_confident_neighbour}
+    # Held-out reaching every 5 epochs (0, 5, ..., 20, the epochs of Fig. 5): each evaluation is 80
+    # motions of robot time; `--set tasks.reach.evaluation.every=1` for finer learning curves.
+    evaluation: {every: 5}

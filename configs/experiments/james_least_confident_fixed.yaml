@@ -31,3 +31,6 @@ tasks:
       score_only_u_space: true
       skip_clipped: true
       give_up_after_clipped: 2
+    # Held-out reaching every 5 epochs (0, 5, ..., 20, the epochs of Fig. 5): each evaluation is 80
+    # motions of robot time; `--set tasks.reach.evaluation.every=1` for finer learning curves.
+    evaluation: {every: 5}
