@@ -12,8 +12,6 @@
 # epoch of K = 30 arm steps the eyes take 150. One global confidence per task decides U/S (the
 # paper's "representative state confidence"); the maps are kept for the coverage metrics.
 # Fixation is listed first: it settles the reaching state, and metrics.py evaluates it first.
-# The reaching state range is the eyes' joint range; the gaze the hand can actually be fixated at is
-# smaller (the held-out set, configs/experiments/heldout/icub_reaching.npz, records it).
 name: icub_fixation_reaching
 environment: robot
 robot: ../robots/icub.yaml
@@ -46,8 +44,10 @@ tasks:
       kind: joints
       part: head
       joints: [eyes_version, eyes_tilt, eyes_vergence]
-    state_low: [-50.0, -35.0, 0.0]
-    state_high: [50.0, 15.0, 50.0]
+    # The gaze range the hand was fixated at in the held-out babbling run (version -18..31, tilt
+    # -35..15, vergence 12..50 deg), with a margin: uniform goals outside it are unreachable.
+    state_low: [-25.0, -35.0, 5.0]
+    state_high: [35.0, 15.0, 50.0]
     interval: 1.0
     steps_per_epoch: 30
     confidence: {kind: global, grid: [6, 6, 6]}
