@@ -205,14 +205,18 @@ def closed_loop(
 ) -> list[np.ndarray | None]:
     """`steps` commands `clip(psi(s, goal - s), box)` from the current state; the states seen (first: the start).
 
-    Stops early when the state is lost (the last entry is then None).
+    Stops early when the state is lost (the last entry is then None) or when the model gives a
+    non-finite command (a diverged network: nothing is sent).
     """
     s = env.observe() if s is None else s
     seen = [s]
     for _ in range(steps):
         if s is None:
             break
-        s = env.step(np.clip(psi(s, goal - s), *box)).s_next
+        u = np.clip(psi(s, goal - s), *box)
+        if not np.all(np.isfinite(u)):
+            break
+        s = env.step(u).s_next
         seen.append(s)
     return seen
 
@@ -532,8 +536,9 @@ def reach_trials(
 ) -> Trials:
     """Run every trial of `ho`: place the scene and the start pose, then `steps` S-space commands.
 
-    A lost trial's error is measured from the last state seen. With `settle`, the settling task runs
-    after every move and the state is read afterwards (iCub reaching).
+    A lost trial (state not seen, or a non-finite command) has its error measured from the last
+    state seen. With `settle`, the settling task runs after every move and the state is read
+    afterwards (iCub reaching).
     """
     scene_envs = scene_envs or {}
     n, ns = len(ho.targets), ho.targets.shape[1]
@@ -550,7 +555,11 @@ def reach_trials(
         for _ in range(steps):
             if s is None:
                 break
-            tr = env.step(np.clip(psi(s, target - s), *box))
+            u = np.clip(psi(s, target - s), *box)
+            if not np.all(np.isfinite(u)):  # a diverged network: the trial fails, nothing is sent
+                seen.append(None)
+                break
+            tr = env.step(u)
             if settle is not None:
                 settle()
                 s = env.observe()

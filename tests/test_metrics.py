@@ -108,6 +108,15 @@ def test_zero_model_scores_the_start_to_target_distance(planar):
     assert np.isfinite(tr.paths).all()  # nothing moved, nothing lost
 
 
+def test_a_diverged_model_fails_its_trials_without_moving(planar):
+    _, task, arm, ho = planar
+    q = arm.joint_positions()
+    tr = reach_trials(arm, lambda s, ds: np.full(2, np.nan), ho, 4, command_box(task), state_distance(task))
+    assert tr.lost.all() and tr.summary(5.0)["heldout_reach_success"] == 0.0
+    np.testing.assert_allclose(tr.final_error, tr.start_error)
+    arm.move_to(q)
+
+
 def test_prediction_error_zero_for_exact_forward_model(planar):
     _, task, arm, ho = planar
     phi, _ = perfect_models(arm)
