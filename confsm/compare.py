@@ -295,8 +295,12 @@ def sign_flip_test(
 
 
 def samples_to_threshold(x: np.ndarray, y: np.ndarray, threshold: float) -> float | None:
-    """The first sample count where the curve `y(x)` comes down to `threshold`, linearly interpolated."""
-    ok = np.flatnonzero(np.asarray(y) <= threshold)
+    """The first sample count where the curve `y(x)` comes down to `threshold`, linearly interpolated
+    (points without a value, None or NaN, are skipped)."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    keep = ~(np.isnan(x) | np.isnan(y))
+    x, y = x[keep], y[keep]
+    ok = np.flatnonzero(y <= threshold)
     if not len(ok):
         return None
     i = int(ok[0])
@@ -316,23 +320,35 @@ def _curve(metrics: list[dict], task: str, key: str) -> dict[int, tuple[float, f
     return out
 
 
-def aggregate(runs: Mapping[int, list[dict]], task: str, key: str) -> dict[str, list[float]] | None:
-    """Mean, sd, median, min and max over seeds at each epoch measured in every seed."""
+def aggregate(runs: Mapping[int, list[dict]], task: str, key: str) -> dict[str, list] | None:
+    """Mean, sd, median, min and max over the seeds that measured `key` at each epoch (`n` of them).
+
+    A seed without a value at an epoch (not evaluated then, or a diverged network's NaN) is left
+    out there and is None in `per_seed`.
+    """
     curves = [_curve(m, task, key) for m in runs.values()]
-    epochs = sorted(set.intersection(*(set(c) for c in curves))) if curves else []
+    epochs = sorted(set().union(*curves)) if curves else []
     if not epochs:
         return None
-    v = np.array([[c[e][1] for e in epochs] for c in curves])
-    x = np.array([[c[e][0] for e in epochs] for c in curves]).mean(0)
+    v = np.array([[c[e][1] if e in c else np.nan for e in epochs] for c in curves])
+    x = np.array([[c[e][0] if e in c else np.nan for e in epochs] for c in curves])
+    n = (~np.isnan(v)).sum(0)
+    with np.errstate(invalid="ignore"):
+        sd = np.array([np.std(col[~np.isnan(col)], ddof=1) if k > 1 else 0.0 for col, k in zip(v.T, n, strict=True)])
+
+    def plain(a):
+        return [None if np.isnan(y) else float(y) for y in a]
+
     return {
         "epochs": epochs,
-        "samples": x.tolist(),
-        "mean": v.mean(0).tolist(),
-        "sd": v.std(0, ddof=1).tolist() if len(v) > 1 else [0.0] * len(epochs),
-        "median": np.median(v, 0).tolist(),
-        "min": v.min(0).tolist(),
-        "max": v.max(0).tolist(),
-        "per_seed": v.tolist(),
+        "n": n.tolist(),
+        "samples": plain(np.nanmean(x, 0)),
+        "mean": plain(np.nanmean(v, 0)),
+        "sd": plain(sd),
+        "median": plain(np.nanmedian(v, 0)),
+        "min": plain(np.nanmin(v, 0)),
+        "max": plain(np.nanmax(v, 0)),
+        "per_seed": [plain(row) for row in v],
     }
 
 
@@ -422,7 +438,7 @@ def analyse(specs: Sequence[RunSpec], ref: str, budget_epoch: int | None = None)
         curves = {k: {a: aggregate(runs, task, k) for a, runs in by_arm.items()} for k, _, _ in METRICS}
         r = curves["heldout_reach_error"].get(ref)
         tr: dict[str, Any] = {"curves": curves}
-        if r is not None:
+        if r is not None and r["mean"][-1] is not None:
             # On the mean curves (as asked), and on the median curves: one bad seed can drag a mean.
             for stat in ("mean", "median"):
                 threshold = r[stat][-1]
@@ -430,10 +446,9 @@ def analyse(specs: Sequence[RunSpec], ref: str, budget_epoch: int | None = None)
                 for a, c in curves["heldout_reach_error"].items():
                     if c is None:
                         continue
-                    x, per = np.array(c["samples"]), np.array(c["per_seed"])
                     need[a] = {
-                        "curve": samples_to_threshold(x, np.array(c[stat]), threshold),
-                        "per_seed": [samples_to_threshold(x, row, threshold) for row in per],
+                        "curve": samples_to_threshold(c["samples"], c[stat], threshold),
+                        "per_seed": [samples_to_threshold(c["samples"], row, threshold) for row in c["per_seed"]],
                     }
                 n_ref = need[ref]["curve"]
                 for v in need.values():
@@ -446,15 +461,18 @@ def analyse(specs: Sequence[RunSpec], ref: str, budget_epoch: int | None = None)
             for a, runs in by_arm.items():
                 if a == ref:
                     continue
-                pairs = []
-                for seed in sorted(set(ref_runs) & set(runs)):
-                    cr, ca = _curve(ref_runs[seed], task, key), _curve(runs[seed], task, key)
-                    common = sorted(set(cr) & set(ca))
-                    if budget_epoch is not None:
-                        common = [e for e in common if e <= budget_epoch]
-                    if common:
-                        e = common[-1]
-                        pairs.append((seed, e, cr[e][0], cr[e][1], ca[e][1]))
+                curves = {seed: (_curve(ref_runs[seed], task, key), _curve(runs[seed], task, key))
+                          for seed in sorted(set(ref_runs) & set(runs))}  # fmt: skip
+                # The budget: the last epoch (up to `budget_epoch`) any pair measured; every pair is
+                # taken there, and a seed without both values there (a diverged network) is left out.
+                measured = [e for cr, ca in curves.values() for e in set(cr) & set(ca)]
+                measured = [e for e in measured if budget_epoch is None or e <= budget_epoch]
+                if not measured:
+                    continue
+                e = max(measured)
+                pairs = [(seed, e, cr[e][0], cr[e][1], ca[e][1]) for seed, (cr, ca) in curves.items()
+                         if e in cr and e in ca]  # fmt: skip
+                missing = [seed for seed in curves if all(p[0] != seed for p in pairs)]
                 if not pairs:
                     continue
                 lower = next(lb for k, _, lb in METRICS if k == key)
@@ -468,6 +486,7 @@ def analyse(specs: Sequence[RunSpec], ref: str, budget_epoch: int | None = None)
                     reference_mean=float(np.mean([p[3] for p in pairs])),
                     arm_mean=float(np.mean([p[4] for p in pairs])),
                     seeds=[p[0] for p in pairs],
+                    seeds_left_out=missing,
                 )
                 tests.setdefault(key, {})[a] = t
         tr["tests"] = tests
@@ -489,9 +508,9 @@ def _plot_curves(res: dict, out: Path) -> list[Path]:
                 continue
             fig, ax = plt.subplots(figsize=(5.2, 3.4))
             for a, c in cs.items():
-                x, m, sd = np.array(c["samples"]), np.array(c["mean"]), np.array(c["sd"])
-                (line,) = ax.plot(x, m, "-o", ms=3, label=f"{a} (n={len(c['per_seed'])})")
-                ax.fill_between(x, c["min"], c["max"], color=line.get_color(), alpha=0.12, lw=0)
+                x, m, sd, lo, hi = (np.array(c[k], float) for k in ("samples", "mean", "sd", "min", "max"))
+                (line,) = ax.plot(x, m, "-o", ms=3, label=f"{a} (n={max(c['n'])})")
+                ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.12, lw=0)
                 ax.fill_between(x, m - sd, m + sd, color=line.get_color(), alpha=0.22, lw=0)
             if key == "heldout_reach_error" and "threshold_mean" in tr:
                 ax.axhline(tr["threshold_mean"], color="k", ls=":", lw=1, label=f"{res['reference']} final mean")
@@ -536,13 +555,23 @@ def write_outputs(res: dict, specs: Sequence[RunSpec], out: Path) -> None:
         s = next(x for x in specs if x.arm == a)
         md.append(f"| {a} | `{s.experiment}` | {' '.join(f'`{o}`' for o in s.overrides) or '–'} |")
     for task, tr in res["tasks"].items():
-        md += ["", f"## Task `{task}`", "", "Final epoch, mean ± sd over seeds:", ""]
+        md += [
+            "",
+            f"## Task `{task}`",
+            "",
+            "Final epoch, mean ± sd over seeds (n: seeds with a value, if not all):",
+            "",
+        ]
         md += ["| arm | " + " | ".join(t for k, t, _ in METRICS) + " |", "|---|" + "---|" * len(METRICS)]
         for a in res["arms"]:
             cells = []
             for k, _, _ in METRICS:
                 c = tr["curves"][k].get(a)
-                cells.append("–" if c is None else f"{_f(c['mean'][-1])} ± {_f(c['sd'][-1], 2)}")
+                if c is None:
+                    cells.append("–")
+                    continue
+                n, total = c["n"][-1], len(c["per_seed"])
+                cells.append(f"{_f(c['mean'][-1])} ± {_f(c['sd'][-1], 2)}" + (f" (n={n})" if n < total else ""))
             md.append(f"| {a} | " + " | ".join(cells) + " |")
         for stat in ("mean", "median"):
             if f"threshold_{stat}" not in tr:
@@ -565,15 +594,17 @@ def write_outputs(res: dict, specs: Sequence[RunSpec], out: Path) -> None:
                 "is better; for coverage arm - reference):",
                 "",
                 f"| metric | arm | budget (epoch, samples) | {ref} mean | arm mean | mean difference | "
-                "p two-sided | p one-sided (arm better) | p two-sided, signed ranks | n | smallest p possible |",
-                "|---|---|---|---|---|---|---|---|---|---|---|",
+                "p two-sided | p one-sided (arm better) | p two-sided, signed ranks | n | smallest p possible | "
+                "seeds left out |",
+                "|---|---|---|---|---|---|---|---|---|---|---|---|",
             ]
             for key, per_arm in tr["tests"].items():
                 for a, t in per_arm.items():
                     md.append(
                         f"| {key} | {a} | {t['budget_epoch']}, {t['budget_samples']:.0f} | {_f(t['reference_mean'])} | "
                         f"{_f(t['arm_mean'])} | {_f(t['mean'])} | {_f(t['p_two_sided'])} | {_f(t['p_greater'])} | "
-                        f"{_f(t['p_two_sided_signed_rank'])} | {t['n']} | {_f(t['p_min'])} |"
+                        f"{_f(t['p_two_sided_signed_rank'])} | {t['n']} | {_f(t['p_min'])} | "
+                        f"{', '.join(map(str, t['seeds_left_out'])) or '–'} |"
                     )
         md += ["", "Learning curves:", ""]
         md += [f"![{p.stem}]({p.name})" for p in figs if p.name.startswith(f"curves_{task}_")]

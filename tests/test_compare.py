@@ -68,6 +68,7 @@ def test_samples_to_threshold_interpolates():
     assert samples_to_threshold(x, y, 12.0) == 0.0
     assert samples_to_threshold(x, y, 1.0) is None
     assert samples_to_threshold(x, np.array([10.0, 3.0, 8.0]), 5.0) == pytest.approx(10 * 5 / 7)
+    assert samples_to_threshold(x, [10.0, None, 2.0], 6.0) == pytest.approx(10.0)  # missing point skipped
 
 
 def test_aggregate_over_seeds():
@@ -81,9 +82,10 @@ def test_aggregate_over_seeds():
         ]
 
     a = aggregate({0: run([4.0, 2.0, None]), 1: run([6.0, 4.0, 1.0])}, "t", "heldout_reach_error")
-    assert a["epochs"] == [0, 1] and a["samples"] == [0.0, 10.0]  # epoch 2 missing in seed 0
-    assert a["mean"] == [5.0, 3.0] and a["min"] == [4.0, 2.0] and a["max"] == [6.0, 4.0]
-    assert a["sd"] == pytest.approx([np.sqrt(2), np.sqrt(2)])
+    assert a["epochs"] == [0, 1, 2] and a["samples"] == [0.0, 10.0, 20.0] and a["n"] == [2, 2, 1]
+    assert a["mean"] == [5.0, 3.0, 1.0] and a["min"] == [4.0, 2.0, 1.0] and a["max"] == [6.0, 4.0, 1.0]
+    assert a["sd"] == pytest.approx([np.sqrt(2), np.sqrt(2), 0.0])
+    assert a["per_seed"] == [[4.0, 2.0, None], [6.0, 4.0, 1.0]]  # epoch 2 missing in seed 0
     share = aggregate({0: run([1, 1, 1])}, "t", "s_space_share")
     assert share["mean"] == [0.0, 0.1, 0.2]
 
@@ -132,6 +134,7 @@ def test_comparison_writes_curves_thresholds_and_tests(comparison):
         assert t["n"] == 2 and t["budget_epoch"] == 3 and t["p_min"] == 0.5
         assert t["mean"] == pytest.approx(t["reference_mean"] - t["arm_mean"])
         assert t["p_two_sided_signed_rank"] in (0.5, 1.0)  # two pairs: 2/4 or 4/4 of the patterns
+        assert t["seeds_left_out"] == []
         # Same seed, same untrained networks and arm: epoch 0 scores the same in every arm.
         c = tr["curves"]["heldout_reach_error"][arm]
         assert c["per_seed"][0][0] == pytest.approx(passive["per_seed"][0][0])
@@ -259,3 +262,31 @@ def test_sigterm_kills_the_runs_in_flight(tmp_path):
             proc.wait()
         for pid in _processes_mentioning(f"{out}/runs/"):
             os.kill(pid, signal.SIGKILL)
+
+
+def test_a_seed_without_a_value_at_the_budget_is_left_out_of_the_pairs(tmp_path):
+    from confsm.compare import analyse
+
+    def write(path, errors):
+        path.mkdir(parents=True)
+        lines = [{"epoch": e, "tasks": {"t": {"samples": 10 * e, "epoch_steps": 10, "s_space_steps": 0,
+                                              "heldout_reach_error": v}}} for e, v in enumerate(errors)]  # fmt: skip
+        (path / "metrics.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+
+    specs = []
+    for arm, per_seed in (
+        ("passive", [[9, 4, 2], [9, 5, 3], [9, 6, 4]]),
+        ("active", [[9, 3, 1], [9, 2, 1], [9, 2, None]]),
+    ):
+        for seed, errors in enumerate(per_seed):
+            write(tmp_path / arm / str(seed), errors)
+            specs.append(RunSpec(arm, seed, PLANAR, [], tmp_path / arm / str(seed), tmp_path / "log"))
+    t = analyse(specs, "passive")["tasks"]["t"]
+    test = t["tests"]["heldout_reach_error"]["active"]
+    assert test["budget_epoch"] == 2 and test["seeds"] == [0, 1] and test["seeds_left_out"] == [2]
+    assert test["mean"] == pytest.approx(((2 - 1) + (3 - 1)) / 2)
+    c = t["curves"]["heldout_reach_error"]["active"]
+    assert c["n"] == [3, 3, 2] and c["mean"][-1] == 1.0
+    assert t["threshold_mean"] == pytest.approx(3.0)
+    # active's mean curve [9, 7/3, 1] crosses 3 between 0 and 10 samples: 10 * (9 - 3) / (9 - 7/3)
+    assert t["samples_to_threshold_mean"]["active"]["curve"] == pytest.approx(10 * 6 / (9 - 7 / 3))
