@@ -124,7 +124,7 @@ class RunSpec:
         m = self.out / "metrics.jsonl"
         if m.exists():
             lines = [json.loads(x) for x in m.read_text().splitlines() if x.strip()]
-            if lines and lines[-1]["epoch"] >= self.config().epochs:
+            if lines and lines[-1]["epoch"] >= self.config().total_epochs:
                 return "done"
         started = (self.out / "samples.sqlite").exists() or latest_checkpoint(self.out / "checkpoints")
         return "partial" if started else "new"
@@ -313,7 +313,9 @@ def _curve(metrics: list[dict], task: str, key: str) -> dict[int, tuple[float, f
     """{epoch: (samples, value)} where `key` was measured."""
     out = {}
     for m in metrics:
-        t = m["tasks"][task]
+        t = m["tasks"].get(task)
+        if t is None:
+            continue  # not the task's stage
         v = t["s_space_steps"] / t["epoch_steps"] if key == "s_space_share" and t.get("epoch_steps") else t.get(key)
         if v is not None:
             out[m["epoch"]] = (float(t["samples"]), float(v))
@@ -432,7 +434,8 @@ def analyse(specs: Sequence[RunSpec], ref: str, budget_epoch: int | None = None)
     by_arm: dict[str, dict[int, list[dict]]] = {}
     for s in specs:
         by_arm.setdefault(s.arm, {})[s.seed] = _metrics(s)
-    tasks = list(next(iter(by_arm[ref].values()))[0]["tasks"])
+    # in order of appearance: a later stage's task joins the metrics lines at its stage
+    tasks = list(dict.fromkeys(t for lines in by_arm[ref].values() for m in lines for t in m["tasks"]))
     res: dict[str, Any] = {"reference": ref, "arms": list(by_arm), "tasks": {}}
     for task in tasks:
         curves = {k: {a: aggregate(runs, task, k) for a, runs in by_arm.items()} for k, _, _ in METRICS}

@@ -29,6 +29,12 @@ class StateConfig:
     marker_params: dict[str, Any] = field(default_factory=dict)
     part: str | None = None
     joints: list[str] = field(default_factory=list)
+    # Our reading of the paper's reaching state, "the gaze when fixating the hand": with a value, a
+    # joint state counts only while the task that settles it (`ExperimentConfig.settlers`) has its
+    # state within `fixated_within` of its goal (pixels, mean over cameras). A read waits up to
+    # `fixated_wait` robot seconds for that, else the state is not seen (the step is not learned).
+    fixated_within: float | None = None
+    fixated_wait: float = 1.0
 
     @property
     def dim(self) -> int:
@@ -39,6 +45,10 @@ class StateConfig:
             raise ValueError("state.cameras: at least one camera for a marker state")
         if self.kind == "joints" and (not self.part or not self.joints):
             raise ValueError("state.part and state.joints for a joint-angle state")
+        if self.fixated_within is not None and (self.kind != "joints" or self.fixated_within <= 0):
+            raise ValueError("state.fixated_within: a positive distance, for a joint-angle state only")
+        if self.fixated_wait < 0:
+            raise ValueError("state.fixated_wait >= 0")
 
 
 @dataclass
@@ -56,10 +66,13 @@ class NetworkConfig:
     # state by a small part of its range, so scaling by the whole span would leave Psi's ds
     # input near zero and make plain gradient descent at eta = 0.05 crawl.
     ds_fraction: float = 0.125
+    # Our choice: a fit that diverges to NaN is redone at half the rate, up to this many times
+    # (`SensorimotorModels.fit`); 0 keeps the paper's eta whatever happens.
+    divergence_retries: int = 4
 
     def validate(self) -> None:
-        if self.hidden < 1 or self.batch_size < 1:
-            raise ValueError("hidden >= 1 and batch_size >= 1")
+        if self.hidden < 1 or self.batch_size < 1 or self.divergence_retries < 0:
+            raise ValueError("hidden >= 1, batch_size >= 1 and divergence_retries >= 0")
         if self.eta <= 0 or self.tau <= 0 or self.init_range <= 0 or self.ds_fraction <= 0:
             raise ValueError("positive eta, tau, init_range and ds_fraction")
 
@@ -183,6 +196,13 @@ class TaskConfig:
     confidence: ConfidenceConfig = field(default_factory=ConfidenceConfig)
     exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    # The paper's iCub order, "fixation was run firstly, followed by the learning of the arm
+    # reaching": a task `after` another runs its E epochs once that task's have ended; that task
+    # (which needs a fixed goal) then acts as a servo toward its goal, learning nothing more, while
+    # this one learns. Until its turn a task `waiting: hold`s still, or `babble`s in U-space with
+    # nothing recorded (iCub: the arm shows the eyes its hand in varied poses).
+    after: str | None = None
+    waiting: Literal["hold", "babble"] = "hold"
 
     @property
     def state_dim(self) -> int:
@@ -279,6 +299,16 @@ class ExperimentConfig:
                     raise ValueError(
                         f"task {name}: a planar arm has a 2-D marker state and {len(self.planar.links)} joints"
                     )
+        for name, t in self.tasks.items():
+            if t.after is not None:
+                if t.after not in self.tasks or t.after == name:
+                    raise ValueError(f"tasks.{name}.after: another task's name (tasks: {sorted(self.tasks)})")
+                if self.tasks[t.after].exploration.goal != "fixed":
+                    raise ValueError(f"tasks.{name}.after: task {t.after} serves as a servo, so it needs goal: fixed")
+            if t.state.fixated_within is not None and name not in self.settlers():
+                raise ValueError(f"tasks.{name}.state.fixated_within: no task with a fixed goal moves {t.state.joints}")
+        for name in self.tasks:
+            self.stage(name)  # raises on a cycle of `after`
 
     def interval(self, task: str) -> float:
         t = self.tasks[task].interval
@@ -287,6 +317,38 @@ class ExperimentConfig:
     def steps(self, task: str) -> int:
         k = self.tasks[task].steps_per_epoch
         return self.steps_per_epoch if k is None else k
+
+    def stage(self, task: str) -> int:
+        """0 for a task that learns from the start, else one more than the stage of its `after` task."""
+        seen = [task]
+        while (after := self.tasks[seen[-1]].after) is not None:
+            if after in seen:
+                raise ValueError(f"tasks.{task}.after: a cycle ({' -> '.join([*seen, after])})")
+            seen.append(after)
+        return len(seen) - 1
+
+    @property
+    def total_epochs(self) -> int:
+        """The run's epochs: E per stage."""
+        return self.epochs * (1 + max(self.stage(n) for n in self.tasks))
+
+    def task_epoch(self, task: str, epoch: int) -> int | None:
+        """The task's own epoch (0 = untrained .. E) at run epoch `epoch`; None outside its stage."""
+        k = epoch - self.epochs * self.stage(task)
+        return k if 0 <= k <= self.epochs else None
+
+    def settlers(self) -> dict[str, str]:
+        """{task: the task that settles its state}: a joint-angle state whose joints another task with a
+        fixed goal moves (iCub: the gaze of reaching is settled by fixation)."""
+        out = {}
+        for name, t in self.tasks.items():
+            if t.state.kind != "joints":
+                continue
+            for other, o in self.tasks.items():
+                moves_it = other != name and o.part == t.state.part and set(t.state.joints) <= set(o.joints)
+                if moves_it and o.exploration.goal == "fixed":
+                    out[name] = other
+        return out
 
 
 def load_experiment(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> ExperimentConfig:

@@ -5,16 +5,21 @@ in its own thread (tasks run concurrently, each environment pacing itself in rob
 every task trains Phi and Psi for L iterations on all its samples so far. Epoch 0 is the
 untrained state, recorded before any step so that figures can start from it.
 
+Stages (`TaskConfig.after`, the paper's iCub order): a task after another learns in the next E
+epochs, so a run has E per stage. While one stage explores, the tasks of earlier stages run as
+servos toward their goals and later ones hold or babble, in threads beside it, nothing recorded.
+
 The run folder (`out_dir`):
 - `config.yaml`: the config used;
 - `samples.sqlite`: every step, committed as it is taken (`confsm/store.py`);
 - `checkpoints/epoch_NNN.pt`: weights, confidences, RNG states and the run's history, per epoch;
 - `metrics.jsonl`: one JSON object per epoch: `epoch`, `wall_time` (s, cumulative over sessions),
-  `explore_s`, `learn_s`, `eval_s`, and `tasks: {name: {...}}` with the counts, confidences,
-  coverages and losses of `TaskLearner.metrics()`, `us_per_iteration` (one iteration trains Phi
-  and Psi together), and whatever the evaluators returned;
-- `confidence.npz`: per task, the control and prediction maps at the end of every epoch
-  (`<task>.control`, `<task>.prediction`: epochs x grid; `<task>.epochs`);
+  `explore_s`, `learn_s`, `eval_s`, and `tasks: {name: {...}}` for the tasks of the epoch's stage:
+  `task_epoch` (the task's own epoch, 0..E), the counts, confidences, coverages and losses of
+  `TaskLearner.metrics()`, `us_per_iteration` (one iteration trains Phi and Psi together), and
+  whatever the evaluators returned;
+- `confidence.npz`: per task, the control and prediction maps at the end of each of its epochs
+  (`<task>.control`, `<task>.prediction`: epochs x grid; `<task>.epochs`, its own epochs);
 - the figures (`confsm/figures.py`).
 
 Resume (`resume=True`): the last checkpoint is loaded, the samples stored after it are replayed
@@ -29,6 +34,7 @@ import fcntl
 import io
 import json
 import math
+import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
 from concurrent.futures import ThreadPoolExecutor
@@ -101,6 +107,9 @@ class _Run:
         self.progress = Progress(progress)
         self.evaluators = list(evaluators)
         self.learners = make_learners(cfg)
+        for ev in self.evaluators:
+            if hasattr(ev, "bind"):
+                ev.bind(self.learners)
         self.metrics: list[dict] = []
         self.snapshots: dict[str, dict[str, list]] = {
             n: {"epochs": [], "control": [], "prediction": []} for n in cfg.tasks
@@ -162,6 +171,23 @@ class _Run:
         return done_epoch + 1, started
 
     # --- one epoch ---------------------------------------------------------------------------
+    def learning(self, epoch: int) -> list[str]:
+        """The tasks that explore and learn in run epoch `epoch` (those of its stage; none at epoch 0)."""
+        return [n for n in self.learners if self.cfg.task_epoch(n, epoch) not in (None, 0)]
+
+    def side_tasks(self, epoch: int) -> dict[str, str]:
+        """{task: "servo" | "babble"}: what the tasks outside this epoch's stage do while it explores."""
+        learning = self.learning(epoch)
+        if not learning:
+            return {}
+        stage, out = self.cfg.stage(learning[0]), {}
+        for name, t in self.cfg.tasks.items():
+            if self.cfg.stage(name) < stage:
+                out[name] = "servo"
+            elif self.cfg.stage(name) > stage and t.waiting == "babble":
+                out[name] = "babble"
+        return out
+
     def explore(self, epoch: int, started: dict[str, int]) -> None:
         def run(name: str) -> None:
             learner, env = self.learners[name], self.envs[name]
@@ -176,26 +202,47 @@ class _Run:
                 s = tr.s_next
                 st = learner.epoch_stats
                 self.progress.live(
-                    f"epoch {epoch}/{self.cfg.epochs} {name} step {step + 1}/{k_total} "
+                    f"epoch {epoch}/{self.cfg.total_epochs} {name} step {step + 1}/{k_total} "
                     f"S-space {st['s_space'] / st['steps']:.0%} C {learner.control.mean():.3f}"
                 )
 
-        names = [n for n in self.learners if started[n] < self.cfg.steps(n)]
-        if len(names) == 1:
+        done = threading.Event()
+
+        def side(name: str, how: str) -> None:
+            """Servo toward the goal, or babble, unrecorded, until the learning tasks are done."""
+            learner, env = self.learners[name], self.envs[name]
+            s = env.observe()
+            while not done.is_set():
+                s = env.step(learner.servo_command(s) if how == "servo" else learner.explorer.u_space()).s_next
+
+        names = [n for n in self.learning(epoch) if started[n] < self.cfg.steps(n)]
+        sides = self.side_tasks(epoch) if names else {}
+        if len(names) == 1 and not sides:
             run(names[0])
         elif names:
-            with ThreadPoolExecutor(max_workers=len(names), thread_name_prefix="confsm-task") as pool:
-                for f in [pool.submit(run, n) for n in names]:
-                    f.result()  # re-raises a task's error
+            workers = len(names) + len(sides)
+            with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="confsm-task") as pool:
+                side_futures = [pool.submit(side, n, how) for n, how in sides.items()]
+                try:
+                    for f in [pool.submit(run, n) for n in names]:
+                        f.result()  # re-raises a task's error
+                finally:
+                    done.set()
+                for f in side_futures:
+                    f.result()
 
     def evaluate(self, epoch: int) -> dict[str, dict]:
+        """The evaluators' results for the tasks of this epoch's stage, called with each task's own epoch."""
         out: dict[str, dict] = {}
         for name, learner in self.learners.items():
+            own = self.cfg.task_epoch(name, epoch)
+            if own is None:
+                continue
             env, res = self.envs[name], {}
             if self.evaluators:
                 q = env.joint_positions()
                 for ev in self.evaluators:
-                    res.update(ev(learner, env, epoch))
+                    res.update(ev(learner, env, own))
                 env.move_to(q)  # exploration goes on from where it was
             out[name] = res
         return out
@@ -211,13 +258,16 @@ class _Run:
             "tasks": {},
         }
         for name, learner in self.learners.items():
-            m = learner.metrics()
-            it = self.cfg.iterations if epoch > 0 and learner.n_samples else 0
+            own = self.cfg.task_epoch(name, epoch)
+            if own is None:
+                continue  # not this task's stage: nothing of it changed
+            m = {"task_epoch": own, **learner.metrics()}
+            it = self.cfg.iterations if name in learn_s and learner.n_samples else 0
             m["us_per_iteration"] = learn_s[name] / it * 1e6 if it else None
             m.update(evals[name])
             line["tasks"][name] = m
             snap = self.snapshots[name]
-            snap["epochs"].append(epoch)
+            snap["epochs"].append(own)
             snap["control"].append(torch.from_numpy(learner.control.values.copy()))
             snap["prediction"].append(torch.from_numpy(learner.prediction.values.copy()))
         line = _plain(line)
@@ -242,6 +292,8 @@ class _Run:
     def _write_confidence(self) -> None:
         arrays = {}
         for name, snap in self.snapshots.items():
+            if not snap["epochs"]:
+                continue  # a later stage's task, not started yet
             arrays[f"{name}.epochs"] = np.asarray(snap["epochs"])
             arrays[f"{name}.control"] = np.stack([t.numpy() for t in snap["control"]])
             arrays[f"{name}.prediction"] = np.stack([t.numpy() for t in snap["prediction"]])
@@ -254,8 +306,9 @@ class _Run:
             # metrics.jsonl stores NaN as null (e.g. confidence of a task that had no valid sample)
             m = {k: float("nan") if v is None else v for k, v in m.items()}
             us = m["us_per_iteration"]
+            own = "" if m["task_epoch"] == line["epoch"] else f" (its epoch {m['task_epoch']})"
             self.progress.line(
-                f"epoch {line['epoch']:3d}/{self.cfg.epochs} {name}: samples {m['samples']} "
+                f"epoch {line['epoch']:3d}/{self.cfg.total_epochs} {name}{own}: samples {m['samples']} "
                 f"(valid {m['valid_samples']}), S-space {m['s_space_steps']}/{m['epoch_steps']}, "
                 f"C control {m['control_confidence']:.3f} prediction {m['prediction_confidence']:.3f}, "
                 f"coverage {m['confidence_coverage']:.2f}, visited {m['visited_coverage']:.2f}"
@@ -277,10 +330,12 @@ def run_experiment(
 
     `envs` maps each task name to its environment (the caller opens and closes them).
     `evaluators` are called after each epoch's learning (and at epoch 0) as
-    `evaluator(task_learner, env, epoch) -> dict`, merged into that task's metrics; the arm is
-    moved back to where it was afterwards. `learning_phase()` is entered around each epoch's
-    off-line learning: the embedded runner pauses a simulated world there, since nothing needs
-    it while Phi and Psi train (a real robot simply holds its pose).
+    `evaluator(task_learner, env, epoch) -> dict` for the tasks of the epoch's stage, `epoch` being
+    the task's own; the result is merged into that task's metrics and the arm is moved back to where
+    it was afterwards. An evaluator with a `bind(learners)` method is first given every task's
+    learner. `learning_phase()` is entered around each epoch's off-line learning: the embedded
+    runner pauses a simulated world there, since nothing needs it while Phi and Psi train (a real
+    robot simply holds its pose).
     """
     from confsm.figures import write_run_figures  # matplotlib only when a run is written
 
@@ -289,21 +344,19 @@ def run_experiment(
     torch.set_num_threads(1)  # small matrices: threading costs more than it gives
     try:
         first, started = run.open(resume)
-        for epoch in range(first, cfg.epochs + 1):
+        for epoch in range(first, cfg.total_epochs + 1):
             if not (epoch == first and any(started.values())):
                 for learner in run.learners.values():
                     learner.start_epoch()
             t0 = time.perf_counter()
-            if epoch > 0:
-                run.explore(epoch, started)
+            run.explore(epoch, started)
             started = {n: 0 for n in started}
             t1 = time.perf_counter()
             learn_s = {}
             with learning_phase():
-                for name, learner in run.learners.items():
+                for name in run.learning(epoch):
                     t = time.perf_counter()
-                    if epoch > 0:
-                        learner.learn(cfg.iterations)
+                    run.learners[name].learn(cfg.iterations)
                     learn_s[name] = time.perf_counter() - t
             t2 = time.perf_counter()
             evals = run.evaluate(epoch)

@@ -71,12 +71,18 @@ def _maps(columns: list[tuple[str, dict, str, dict]], path: Path) -> Path | None
     return path
 
 
+def task_lines(metrics: list[dict], task: str) -> list[tuple[int, dict]]:
+    """(the task's own epoch, its entry) for the metrics lines of its stage."""
+    return [(m["tasks"][task].get("task_epoch", m["epoch"]), m["tasks"][task]) for m in metrics if task in m["tasks"]]
+
+
 def _s_space(series: list[tuple[str, list[dict], str]], path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(5, 3.2))
     width = 0.8 / max(len(series), 1)
     for i, (label, metrics, task) in enumerate(series):
-        eps = np.array([m["epoch"] for m in metrics if m["epoch"] > 0])
-        counts = [m["tasks"][task]["s_space_steps"] for m in metrics if m["epoch"] > 0]
+        lines = [(e, t) for e, t in task_lines(metrics, task) if e > 0]
+        eps = np.array([e for e, _ in lines])
+        counts = [t["s_space_steps"] for _, t in lines]
         ax.bar(eps + (i - (len(series) - 1) / 2) * width, counts, width, label=label)
     ax.set_xlabel("epoch")
     ax.set_ylabel("S-space steps")
@@ -92,10 +98,11 @@ def _s_space(series: list[tuple[str, list[dict], str]], path: Path) -> Path:
 def _confidence(series: list[tuple[str, list[dict], str]], path: Path) -> Path:
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
     for label, metrics, task in series:
-        eps = [m["epoch"] for m in metrics]
+        lines = task_lines(metrics, task)
+        eps = [e for e, _ in lines]
 
-        def get(key, metrics=metrics, task=task):
-            return [m["tasks"][task][key] for m in metrics]
+        def get(key, lines=lines):
+            return [t[key] for _, t in lines]
 
         axes[0].plot(eps, get("control_confidence"), "-o", ms=3, label=f"control map mean {label}")
         axes[0].plot(eps, get("prediction_confidence"), "-s", ms=3, label=f"prediction map mean {label}")

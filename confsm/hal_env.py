@@ -78,6 +78,31 @@ class JointState:
         return pos
 
 
+class FixatedState:
+    """A joint state read only while another task's marker state is at its goal (iCub reaching: the
+    gaze is where the hand is only while fixation holds the hand at the image centres).
+
+    After `t` the marker is looked at every `poll` robot seconds, up to `wait`; the joints are read
+    once it is within `within` of `goal` (pixels, mean over the cameras), else the state is None.
+    """
+
+    def __init__(self, joints: JointState, marker: MarkerState, goal, within: float, wait: float, poll: float, clock):
+        self.joints, self.marker, self.goal = joints, marker, np.asarray(goal, float)
+        self.within, self.wait, self.poll, self.clock = within, wait, poll, clock
+
+    def fixated(self, m: np.ndarray | None) -> bool:
+        return m is not None and float(np.linalg.norm((m - self.goal).reshape(-1, 2), axis=1).mean()) <= self.within
+
+    def read_after(self, t: float) -> np.ndarray | None:
+        deadline = t + self.wait
+        while not self.fixated(self.marker.read_after(t)):
+            if t >= deadline:
+                return None
+            t = min(t + self.poll, deadline)
+            self.clock.sleep_until(t, timeout=self.joints.timeout)
+        return self.joints.read_after(t)
+
+
 class HalEnvironment:
     """One task's motor group and state on the robot (implements `confsm.env.Environment`)."""
 
@@ -132,7 +157,7 @@ class HalRobot:
         self.robot, self.session, self.bus, self.clock = robot, session, bus, clock
         self.timeouts = timeouts or HalTimeouts()
         self.motion: dict[str, MotionControl] = {}
-        self.cameras: dict[str, CameraSubscriber] = {}
+        self.cameras: dict[tuple[str, str], CameraSubscriber] = {}
 
     def part(self, name: str) -> MotionControl:
         if name not in self.motion:
@@ -160,23 +185,36 @@ class HalRobot:
             self.motion[name] = mc
         return self.motion[name]
 
-    def camera(self, name: str) -> CameraSubscriber:
-        if name not in self.cameras:
+    def camera(self, name: str, user: str = "") -> CameraSubscriber:
+        """The subscriber of camera `name` for `user`: a task thread waits on its own subscriber."""
+        if (name, user) not in self.cameras:
             if name not in self.robot.cameras:
                 raise KeyError(
                     f"robot {self.robot.name} has no camera {name!r} (cameras: {sorted(self.robot.cameras)})"
                 )
             # One frame per step is all a task reads: subscribe only while waiting for it.
-            self.cameras[name] = CameraSubscriber(self.session, self.robot.name, name, on_demand=True)
-        return self.cameras[name]
+            self.cameras[name, user] = CameraSubscriber(self.session, self.robot.name, name, on_demand=True)
+        return self.cameras[name, user]
+
+    def _marker(self, exp: ExperimentConfig, task_name: str, user: str) -> MarkerState:
+        st = exp.tasks[task_name].state
+        marker = from_dict(MarkerConfig, st.marker_params, path=f"tasks.{task_name}.state.marker_params")
+        return MarkerState([self.camera(c, user) for c in st.cameras], marker, self.timeouts.frame)
 
     def environment(self, exp: ExperimentConfig, task_name: str) -> HalEnvironment:
         task = exp.tasks[task_name]
-        if task.state.kind == "marker":
-            marker = from_dict(MarkerConfig, task.state.marker_params, path=f"tasks.{task_name}.state.marker_params")
-            state = MarkerState([self.camera(c) for c in task.state.cameras], marker, self.timeouts.frame)
+        st = task.state
+        if st.kind == "marker":
+            state = self._marker(exp, task_name, task_name)
         else:
-            state = JointState(self.part(task.state.part), list(task.state.joints), self.clock, self.timeouts.frame)
+            state = JointState(self.part(st.part), list(st.joints), self.clock, self.timeouts.frame)
+            if st.fixated_within is not None:
+                f = exp.settlers()[task_name]
+                goal = exp.tasks[f].exploration.goal_state
+                poll = exp.interval(f)
+                state = FixatedState(
+                    state, self._marker(exp, f, task_name), goal, st.fixated_within, st.fixated_wait, poll, self.clock
+                )
         return HalEnvironment(task, exp.interval(task_name), self.part(task.part), state, self.clock, self.timeouts)
 
     def close(self) -> None:

@@ -44,6 +44,7 @@ class TaskLearner:
         self._ds: list[np.ndarray] = []
         self.total_steps = 0
         self.epoch_stats = self._zero_stats()
+        self.last_eta: float | None = None  # the rate the last fit ran at (below eta after a divergence)
 
     @staticmethod
     def _zero_stats() -> dict[str, int]:
@@ -63,6 +64,16 @@ class TaskLearner:
 
     def choose(self, s: np.ndarray | None) -> Choice:
         return self.explorer.choose(s, self.p_s_space(s), self.control, self.models.control)
+
+    def servo_command(self, s: np.ndarray | None) -> np.ndarray:
+        """A command toward the fixed goal with the learned Psi, clipped like an S-space step; no
+        motion when the state is not seen or the network gives no finite command."""
+        if s is None:
+            return np.zeros(self.cfg.motor_dim)
+        m = self.cfg.motor
+        goal = np.asarray(self.cfg.exploration.goal_state, float)
+        u = np.clip(self.models.control(s, goal - s), m.low * m.gain, m.high * m.gain)
+        return u if np.all(np.isfinite(u)) else np.zeros(self.cfg.motor_dim)
 
     def make_record(self, tr: Transition, choice: Choice, epoch: int, step: int) -> StepRecord:
         """The stored form of a step, with the current models' errors on it (eq. 8, 9-10)."""
@@ -154,7 +165,7 @@ class TaskLearner:
     def learn(self, iterations: int) -> None:
         """L iterations of off-line learning of Phi and Psi on all samples so far."""
         if self._s:
-            self.models.fit(*self.samples(), iterations, self.train_rng)
+            self.last_eta = self.models.fit(*self.samples(), iterations, self.train_rng)
 
     def metrics(self) -> dict:
         losses = self.models.losses(*self.samples()) if self._s else {"phi": None, "psi": None}
@@ -175,6 +186,7 @@ class TaskLearner:
             "visited_coverage": self.control.visited(),
             "loss_phi": losses["phi"],
             "loss_psi": losses["psi"],
+            "eta": self.last_eta,
             "given_up_cells": len(self.explorer.given_up),
         }
 

@@ -186,20 +186,6 @@ def write_heldouts(
 
 
 # --- settling (a state moved by another task's fixed-goal controller) -------------------------
-def settlers(cfg: ExperimentConfig) -> dict[str, str]:
-    """{task: the task that settles its state}: a joint-angle state whose joints another task with a
-    fixed goal moves (iCub: the gaze of reaching is settled by fixation)."""
-    out = {}
-    for name, t in cfg.tasks.items():
-        if t.state.kind != "joints":
-            continue
-        for other, o in cfg.tasks.items():
-            moves_it = other != name and o.part == t.state.part and set(t.state.joints) <= set(o.joints)
-            if moves_it and o.exploration.goal == "fixed":
-                out[name] = other
-    return out
-
-
 def closed_loop(
     env: Environment, psi: Model, goal: np.ndarray, steps: int, box: tuple[float, float], s: np.ndarray | None = None
 ) -> list[np.ndarray | None]:
@@ -439,7 +425,7 @@ def build_heldouts(
     `interval ratio` of its steps, so the hand is seen in many places. Poses are restored after.
     """
     say = progress or (lambda _msg: None)
-    settled = settlers(cfg)
+    settled = cfg.settlers()
     unknown = set(tasks or ()) - set(cfg.tasks)
     if unknown:
         raise ValueError(f"no task(s) {sorted(unknown)} in {cfg.name}")
@@ -620,13 +606,18 @@ class HeldOutEvaluator:
     ):
         self.cfg, self.heldouts, self.envs = cfg, dict(heldouts), dict(envs)
         self.out = None if out_dir is None else Path(out_dir) / "eval"
-        self.settled = settlers(cfg)
+        self.settled = cfg.settlers()
         order = list(cfg.tasks)
         for t, f in self.settled.items():
             if order.index(f) > order.index(t):
                 raise ValueError(f"task {f} settles the state of {t}: list it before {t} in `tasks`")
         self._learners: dict[str, TaskLearner] = {}
         self._reachable: dict[str, np.ndarray] = {}
+
+    def bind(self, learners: Mapping[str, TaskLearner]) -> None:
+        """All the run's learners (`run_experiment` calls this): a settling task's Psi is needed even
+        in epochs where that task itself is not evaluated (a later stage, or after a resume)."""
+        self._learners.update(learners)
 
     def _settle(self, name: str) -> Callable[[], None] | None:
         f = self.settled.get(name)

@@ -14,12 +14,16 @@ padded output's weights start at 0 and get zero gradient, so padding changes not
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import torch
 
 from confsm.config import NetworkConfig
 
 _CHUNK = 1000  # iterations whose minibatches are gathered at once (bounds memory)
+
+log = logging.getLogger(__name__)
 
 
 class MLPBank(torch.nn.Module):
@@ -189,10 +193,28 @@ class SensorimotorModels:
         zs, zu, zds = self.s.to_unit(s), self.u.to_unit(u), self.ds.to_unit(ds)
         return [t(zs, zu), t(zs, zds)], [t(zds), t(zu)]
 
-    def fit(self, s: np.ndarray, u: np.ndarray, ds: np.ndarray, iterations: int, rng: np.random.Generator) -> None:
-        """Train Phi on (s, u) -> ds and Psi on (s, ds) -> u, minibatches from all rows."""
+    def fit(self, s: np.ndarray, u: np.ndarray, ds: np.ndarray, iterations: int, rng: np.random.Generator) -> float:
+        """Train Phi on (s, u) -> ds and Psi on (s, ds) -> u, minibatches from all rows; returns the eta used.
+
+        The paper's eta sits at the edge of stability for plain gradient descent on 100 tanh units:
+        when most units saturate (a handful of samples, e.g. a fixation that saw the hand 7 times),
+        the output layer's step exceeds 2 / curvature and the weights blow up to NaN. Such a fit is
+        undone and redone from the same weights at half the rate, up to `net.divergence_retries`
+        times (the minibatch draws continue; a fit that still diverges leaves the weights as they were).
+        """
         xs, ts = self._data(s, u, ds)
-        self.bank.fit(xs, ts, iterations, self.net.batch_size, self.net.eta, rng)
+        eta = self.net.eta
+        for attempt in range(self.net.divergence_retries + 1):
+            before = {k: v.clone() for k, v in self.bank.state_dict().items()}
+            self.bank.fit(xs, ts, iterations, self.net.batch_size, eta, rng)
+            if all(bool(torch.isfinite(w).all()) for w in self.bank.parameters()):
+                return eta
+            self.bank.load_state_dict(before)
+            if attempt < self.net.divergence_retries:
+                log.warning("training diverged at eta %g on %d samples: retrying at eta %g", eta, len(s), eta / 2)
+                eta /= 2
+        log.warning("training diverged %d times on %d samples: weights left unchanged", attempt + 1, len(s))
+        return 0.0
 
     def losses(self, s: np.ndarray, u: np.ndarray, ds: np.ndarray) -> dict[str, float]:
         """Mean squared error on the given samples, in normalised units."""

@@ -56,9 +56,13 @@ class Run:
 
     def series(self, task: str, key: str) -> tuple[np.ndarray, np.ndarray]:
         """(samples, values) over the epochs where `key` was measured."""
-        pts = [(m["tasks"][task]["samples"], m["tasks"][task].get(key)) for m in self.metrics]
+        pts = [(m["tasks"][task]["samples"], m["tasks"][task].get(key)) for m in self.metrics if task in m["tasks"]]
         pts = [(x, y) for x, y in pts if y is not None]
         return np.array([p[0] for p in pts], float), np.array([p[1] for p in pts], float)
+
+    def last(self, task: str) -> dict:
+        """The task's entry in the last metrics line that has it ({} before any)."""
+        return next((m["tasks"][task] for m in reversed(self.metrics) if task in m["tasks"]), {})
 
     def last_eval(self, task: str, with_paths: bool = False) -> tuple[int, dict[str, np.ndarray]] | None:
         """The latest `eval/<task>_epoch_NNN.npz` (with reaching paths if asked), as (epoch, arrays)."""
@@ -154,7 +158,7 @@ def fig_reaching(run: Run, task: str, path: Path) -> Path | None:
         return None
     epoch, z = ev
     vs = views(run.cfg["tasks"][task])
-    rate = run.metrics[-1]["tasks"][task].get("heldout_reach_success")
+    rate = run.last(task).get("heldout_reach_success")
     fig, axes = plt.subplots(1, len(vs), figsize=(max(5.6, 4.2 * len(vs)), 3.8), squeeze=False)
     for ax, v in zip(axes[0], vs, strict=True):
         a, b = v[0], v[1]
@@ -281,6 +285,7 @@ def _parameters(run: Run) -> list[str]:
             f"Du [{mo['low']}, {mo['high']}], G {mo['gain']}"
             + (f"; interval {t['interval']} s" if t.get("interval") else "")
             + (f"; K {t['steps_per_epoch']}" if t.get("steps_per_epoch") else "")
+            + (f"; learns after {t['after']} (waiting: {t.get('waiting', 'hold')})" if t.get("after") else "")
         )
     return lines
 
@@ -296,10 +301,13 @@ def _final_table(runs: Sequence[Run]) -> list[str]:
             continue
         last = run.metrics[-1]
         for task in run.tasks:
-            m = last["tasks"][task]
+            m = run.last(task)
+            if not m:
+                continue
             share = m["s_space_steps"] / m["epoch_steps"] if m.get("epoch_steps") else None
+            epoch = m.get("task_epoch", last["epoch"])
             rows.append(
-                f"| {run.label} | {task} | {last['epoch']} | {m['samples']} | {_fmt(share, True)} | "
+                f"| {run.label} | {task} | {epoch} | {m['samples']} | {_fmt(share, True)} | "
                 f"{_fmt(m.get('heldout_reach_error'))} | {_fmt(m.get('heldout_reach_success'), True)} | "
                 f"{_fmt(m.get('heldout_prediction_error'))} | {_fmt(m.get('heldout_coverage'), True)} | "
                 f"{_fmt(m.get('heldout_confidence_coverage'), True)} | {last['wall_time']:.1f} |"

@@ -207,3 +207,72 @@ def test_a_run_folder_has_one_writer(tmp_path):
         cfg = load_experiment(PLANAR, ["epochs=1", "steps_per_epoch=2", "iterations=1"])
         with pytest.raises(RuntimeError, match="in use by another process"):
             run_experiment(cfg, make_planar_envs(cfg), tmp_path, progress=False)
+
+
+class CountingArm:
+    """A planar arm that counts its steps; each step first waits (bounded) for `gate()`, so that a
+    side task surely moves while this one learns, whatever the thread scheduling."""
+
+    def __init__(self, arm):
+        self.arm, self.steps, self.gate = arm, 0, None
+        self.state_dim, self.motor_dim = arm.state_dim, arm.motor_dim
+
+    def step(self, u):
+        deadline = time.monotonic() + 10.0
+        while self.gate is not None and not self.gate():
+            assert time.monotonic() < deadline, "the side task never moved"
+            time.sleep(0.001)
+        self.steps += 1
+        return self.arm.step(u)
+
+    def __getattr__(self, name):
+        return getattr(self.arm, name)
+
+
+def staged_config(waiting: str):
+    data = yaml.safe_load(PLANAR.read_text())
+    reach = data["tasks"].pop("reach")
+    data["tasks"]["fix"] = {**reach, "exploration": {"goal": "fixed", "goal_state": [160.0, 120.0]}}
+    data["tasks"]["reach"] = {**reach, "after": "fix", "waiting": waiting}
+    data.update(epochs=2, steps_per_epoch=6, iterations=50)
+    return _config.from_dict(ExperimentConfig, data, source=str(PLANAR))
+
+
+@pytest.mark.parametrize("waiting", ["hold", "babble"])
+def test_stages_learn_in_turn_while_the_earlier_task_serves(tmp_path, waiting):
+    cfg = staged_config(waiting)
+    assert cfg.total_epochs == 4 and cfg.task_epoch("reach", 2) == 0 and cfg.task_epoch("fix", 3) is None
+    calls = []
+
+    def evaluator(learner, env, epoch):
+        calls.append((learner.name, epoch))
+        return {}
+
+    envs = {n: CountingArm(a) for n, a in make_planar_envs(cfg).items()}
+    fix, reach = envs["fix"], envs["reach"]
+    if waiting == "hold":  # reach steps only in its stage: each waits until fix served beyond its 12 steps
+        reach.gate = lambda: fix.steps > 12
+    else:  # fix's steps wait until reach babbled
+        fix.gate = lambda: reach.steps > 0
+    lines = run_experiment(cfg, envs, tmp_path, progress=False, evaluators=[evaluator])
+    assert [m["epoch"] for m in lines] == [0, 1, 2, 3, 4]
+    own = {n: [(m["epoch"], m["tasks"][n]["task_epoch"]) for m in lines if n in m["tasks"]] for n in cfg.tasks}
+    assert own == {"fix": [(0, 0), (1, 1), (2, 2)], "reach": [(2, 0), (3, 1), (4, 2)]}
+    assert calls == [("fix", 0), ("fix", 1), ("fix", 2), ("reach", 0), ("reach", 1), ("reach", 2)]
+    with SampleStore(tmp_path / "samples.sqlite") as st:
+        assert {r.epoch for r in st.records("fix")} == {1, 2} and st.count("fix") == 12
+        assert {r.epoch for r in st.records("reach")} == {3, 4} and st.count("reach") == 12
+    assert lines[-1]["tasks"]["reach"]["us_per_iteration"] > 0
+    if waiting == "hold":
+        assert fix.steps > 12 and reach.steps == 12  # fix served while reach learned; reach held before
+    else:
+        assert reach.steps > 12  # it babbled, unrecorded, while fix learned
+
+
+def test_a_cycle_of_stages_is_refused():
+    data = yaml.safe_load(PLANAR.read_text())
+    reach = data["tasks"]["reach"]
+    fixed = {"goal": "fixed", "goal_state": [160.0, 120.0]}
+    data["tasks"] = {n: {**reach, "after": other, "exploration": fixed} for n, other in (("a", "b"), ("b", "a"))}
+    with pytest.raises(_config.ConfigError, match="cycle"):
+        _config.from_dict(ExperimentConfig, data, source=str(PLANAR))

@@ -25,7 +25,6 @@ from confsm.metrics import (
     reach_trials,
     reachable_cells,
     save_heldouts,
-    settlers,
     state_distance,
     write_heldouts,
 )
@@ -202,7 +201,7 @@ def head_setup():
 
 def test_fixation_settles_the_reaching_state():
     cfg = load_experiment(ICUB)
-    assert settlers(cfg) == {"reaching": "fixation"}
+    assert cfg.settlers() == {"reaching": "fixation"}
 
 
 def test_broyden_servo_fixates_the_linear_head(head_setup):

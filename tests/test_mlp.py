@@ -76,3 +76,37 @@ def test_psi_learns_a_known_linear_map():
     assert err_s < 2.5  # pixels, of steps up to 20
     one = models.control(st[0], ut[0] @ jac.T)
     assert one.shape == (2,)
+
+
+def _few_saturating_samples():
+    """Seven fixation-like samples (4-D pixel state, 3 eye commands): too few to average out the curvature."""
+    rng = np.random.default_rng(3)
+    s = rng.uniform([60, 150, 200, 150], [300, 240, 320, 240], (7, 4))
+    u = rng.uniform(-5, 5, (7, 3))
+    ds = u @ rng.uniform(-5, 5, (3, 4))
+    return s, u, ds
+
+
+def _models(**net):
+    return SensorimotorModels([0] * 4, [320, 240] * 2, [-5] * 3, [5] * 3, NetworkConfig(**net), seed=2)
+
+
+def test_a_diverging_fit_is_redone_at_a_lower_rate():
+    s, u, ds = _few_saturating_samples()
+    diverging = _models(eta=4.0, divergence_retries=0)
+    before = {k: v.clone() for k, v in diverging.bank.state_dict().items()}
+    assert diverging.fit(s, u, ds, 2000, np.random.default_rng(0)) == 0.0  # diverged, nothing kept
+    assert all(torch.equal(before[k], v) for k, v in diverging.bank.state_dict().items())
+
+    guarded = _models(eta=4.0, divergence_retries=8)
+    loss0 = guarded.losses(s, u, ds)
+    eta = guarded.fit(s, u, ds, 2000, np.random.default_rng(0))
+    assert 0.0 < eta < 4.0
+    assert all(bool(torch.isfinite(w).all()) for w in guarded.bank.parameters())
+    loss = guarded.losses(s, u, ds)
+    assert loss["phi"] < loss0["phi"] and loss["psi"] < loss0["psi"]
+
+
+def test_a_stable_fit_keeps_the_configured_rate():
+    s, u, ds = _few_saturating_samples()
+    assert _models(eta=0.01).fit(s, u, ds, 500, np.random.default_rng(0)) == 0.01

@@ -40,10 +40,20 @@ tasks:
   reaching:
     part: right_arm
     joints: [r_shoulder_yaw, r_shoulder_pitch, r_elbow]
+    # The paper's order: "The learning process of the object fixation was run firstly, followed by
+    # the learning of the arm reaching." Reaching learns in epochs 21-40 while fixation, learned,
+    # keeps the hand at the image centres; in epochs 1-20 the arm babbles (nothing recorded) so the
+    # eyes see the hand in varied poses, as in the held-out build.
+    after: fixation
+    waiting: babble
     state:
       kind: joints
       part: head
       joints: [eyes_version, eyes_tilt, eyes_vergence]
+      # "The gaze when fixating the hand": the state counts only while fixation holds the hand within
+      # 10 px of the centres (the held-out build's settled tolerance), waiting up to 1 s robot time.
+      fixated_within: 10.0
+      fixated_wait: 1.0
     # The gaze range the hand was fixated at in the held-out babbling run (version -18..31, tilt
     # -35..15, vergence 12..50 deg), with a margin: uniform goals outside it are unreachable.
     state_low: [-25.0, -35.0, 5.0]
