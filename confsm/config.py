@@ -203,6 +203,10 @@ class TaskConfig:
     # nothing recorded (iCub: the arm shows the eyes its hand in varied poses).
     after: str | None = None
     waiting: Literal["hold", "babble"] = "hold"
+    # Our choice: after this many steps in a row whose state was not seen (the hand out of view),
+    # the task's joints go back to where they were when the run started, where the robot saw it;
+    # also while serving. 0 = never (a random walk may then stay lost for long).
+    home_after_lost: int = 0
 
     @property
     def state_dim(self) -> int:
@@ -229,6 +233,8 @@ class TaskConfig:
             raise ValueError("a positive interval")
         if self.steps_per_epoch is not None and self.steps_per_epoch < 1:
             raise ValueError("steps_per_epoch >= 1")
+        if self.home_after_lost < 0:
+            raise ValueError("home_after_lost >= 0 (0 = never)")
 
 
 @dataclass

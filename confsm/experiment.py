@@ -116,6 +116,7 @@ class _Run:
         }
         self.store: SampleStore | None = None
         self.lock = None  # the open run-folder lock file
+        self.home = {n: env.joint_positions() for n, env in envs.items()}  # the pose the run started from
 
     # --- start or resume ---------------------------------------------------------------------
     def open(self, resume: bool) -> tuple[int, dict[str, int]]:
@@ -188,9 +189,24 @@ class _Run:
                 out[name] = "babble"
         return out
 
+    def homing(self, name: str) -> Callable[[np.ndarray | None], np.ndarray | None]:
+        """`seen(s)` for one task's loop: after `home_after_lost` unseen states in a row it moves the
+        task's joints home and returns the state observed there, else it returns `s`."""
+        n, env, lost = self.cfg.tasks[name].home_after_lost, self.envs[name], [0]
+
+        def seen(s: np.ndarray | None) -> np.ndarray | None:
+            lost[0] = 0 if s is not None else lost[0] + 1
+            if not n or lost[0] < n:
+                return s
+            lost[0] = 0
+            env.move_to(self.home[name])
+            return env.observe()
+
+        return seen
+
     def explore(self, epoch: int, started: dict[str, int]) -> None:
         def run(name: str) -> None:
-            learner, env = self.learners[name], self.envs[name]
+            learner, env, seen = self.learners[name], self.envs[name], self.homing(name)
             k_total = self.cfg.steps(name)
             s = env.observe()
             for step in range(started[name], k_total):
@@ -199,7 +215,7 @@ class _Run:
                 rec = learner.make_record(tr, choice, epoch, step)
                 learner.apply(rec)
                 self.store.add(rec)
-                s = tr.s_next
+                s = seen(tr.s_next)
                 st = learner.epoch_stats
                 self.progress.live(
                     f"epoch {epoch}/{self.cfg.total_epochs} {name} step {step + 1}/{k_total} "
@@ -211,9 +227,10 @@ class _Run:
         def side(name: str, how: str) -> None:
             """Servo toward the goal, or babble, unrecorded, until the learning tasks are done."""
             learner, env = self.learners[name], self.envs[name]
+            seen = self.homing(name) if how == "servo" else (lambda s: s)  # babbling is free to roam
             s = env.observe()
             while not done.is_set():
-                s = env.step(learner.servo_command(s) if how == "servo" else learner.explorer.u_space()).s_next
+                s = seen(env.step(learner.servo_command(s) if how == "servo" else learner.explorer.u_space()).s_next)
 
         names = [n for n in self.learning(epoch) if started[n] < self.cfg.steps(n)]
         sides = self.side_tasks(epoch) if names else {}

@@ -276,3 +276,29 @@ def test_a_cycle_of_stages_is_refused():
     data["tasks"] = {n: {**reach, "after": other, "exploration": fixed} for n, other in (("a", "b"), ("b", "a"))}
     with pytest.raises(_config.ConfigError, match="cycle"):
         _config.from_dict(ExperimentConfig, data, source=str(PLANAR))
+
+
+def test_a_task_that_keeps_losing_its_state_goes_home(tmp_path):
+    cfg = load_experiment(PLANAR, ["epochs=1", "steps_per_epoch=7", "iterations=10", "tasks.reach.home_after_lost=3"])
+    arm = make_planar_envs(cfg)["reach"]
+    home, moves = arm.joint_positions(), []
+
+    class Blind(CountingArm):
+        """Never sees the marker; records where it is sent home to."""
+
+        def observe(self):
+            return None
+
+        def step(self, u):
+            tr = super().step(u)
+            tr.s = tr.s_next = None
+            return tr
+
+        def move_to(self, q):
+            moves.append((self.steps, np.array(q)))
+            self.arm.move_to(q)
+
+    run_experiment(cfg, {"reach": Blind(arm)}, tmp_path, progress=False)
+    assert [k for k, _ in moves] == [3, 6]  # after every third unseen state in a row
+    for _, q in moves:
+        np.testing.assert_array_equal(q, home)
