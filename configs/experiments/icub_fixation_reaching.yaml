@@ -33,6 +33,8 @@ tasks:
     state_high: [320.0, 240.0, 320.0, 240.0]
     interval: 0.2
     steps_per_epoch: 150
+    # Eyes that lost the hand for 5 steps (1 s) look from their start pose again.
+    home_after_lost: 5
     confidence: {kind: global, grid: [4, 4, 4, 4]}
     exploration: {mode: active, goal: fixed, goal_state: [159.5, 119.5, 159.5, 119.5]}
     # Held-out fixation trials: the hand placed by the arm, the eyes from a pose it was seen from.
@@ -51,9 +53,12 @@ tasks:
       part: head
       joints: [eyes_version, eyes_tilt, eyes_vergence]
       # "The gaze when fixating the hand": the state counts only while fixation holds the hand within
-      # 10 px of the centres (the held-out build's settled tolerance), waiting up to 1 s robot time.
-      fixated_within: 10.0
-      fixated_wait: 1.0
+      # 4 px of the centres (1 deg of gaze at fx = 220 px), waiting up to 2 s robot time for it. At
+      # 10 px the gaze error (2.6 deg) was as large as an arm step's gaze change (about 4 deg).
+      fixated_within: 4.0
+      fixated_wait: 2.0
+    # An arm whose hand stays out of sight (or unfixated) for 5 steps goes back to its start pose.
+    home_after_lost: 5
     # The gaze range the hand was fixated at in the held-out babbling run (version -18..31, tilt
     # -35..15, vergence 12..50 deg), with a margin: uniform goals outside it are unreachable.
     state_low: [-25.0, -35.0, 5.0]
