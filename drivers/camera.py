@@ -23,6 +23,7 @@ import logging
 import struct
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -127,13 +128,15 @@ def parse_header(data: bytes) -> tuple[int, float, int, int, str]:
         raise ValueError(f"size mismatch: header says {n} pixel bytes, payload has {len(data) - HEADER_SIZE}")
     if enc == 0 and n != w * h * 3:
         raise ValueError(f"size mismatch: {w}x{h} rgb8 needs {w * h * 3} bytes, header says {n}")
+    if n == 0:  # OpenCV raises its own error type on an empty JPEG
+        raise ValueError("no pixel bytes")
     return seq, stamp, w, h, ENCODINGS[enc]
 
 
 def decode_image(data: bytes, width: int, height: int, encoding: str) -> np.ndarray:
     """Pixels of a checked payload: a zero-copy view for rgb8, a decoded array for JPEG."""
-    if encoding == "rgb8":
-        return np.frombuffer(data, np.uint8, width * height * 3, HEADER_SIZE).reshape(height, width, 3)
+    if encoding == "rgb8":  # read-only, as `data` is bytes
+        return np.ndarray((height, width, 3), np.uint8, data, HEADER_SIZE)
     import cv2
 
     bgr = cv2.imdecode(np.frombuffer(data, np.uint8, offset=HEADER_SIZE), cv2.IMREAD_COLOR)
@@ -141,6 +144,12 @@ def decode_image(data: bytes, width: int, height: int, encoding: str) -> np.ndar
         got = None if bgr is None else bgr.shape
         raise ValueError(f"JPEG does not decode to {width}x{height} RGB (got {got})")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def decode_frame(data: bytes) -> Frame:
+    """Check and decode one payload; ValueError says what is wrong. Raw pixels are a view of `data`."""
+    seq, stamp, w, h, enc = parse_header(data)
+    return Frame(seq, stamp, w, h, enc, decode_image(data, w, h, enc))
 
 
 class CameraPublisher:
@@ -211,31 +220,52 @@ class CameraPublisher:
 
 
 class CameraSubscriber:
-    """Keeps only the newest frame of `<robot>/cam/<name>/image`.
+    """Keeps the newest frame of `<robot>/cam/<name>/image`, and optionally hands each frame to a callback.
 
-    The Zenoh callback only keeps a reference to the newest payload, so it stays short whatever
-    the frame size; the payload is copied out, checked and decoded when a frame is asked for
-    (`latest`, `frame_after`), in the caller's thread. A payload replaced by a newer one before
-    anyone asked is never decoded. Malformed payloads are counted in `malformed` (short ones on
-    arrival, the others when decoded), logged and skipped; `received` counts every arrival.
+    Without `on_frame`, the Zenoh callback only keeps a reference to the newest payload, so it stays
+    short whatever the frame size; the payload is copied out, checked and decoded when a frame is
+    asked for (`latest`, `frame_after`), in the caller's thread, and a payload replaced by a newer one
+    before anyone asked is never decoded.
+
+    With `on_frame`, every payload is decoded in Zenoh's callback thread and the `Frame` is passed to
+    `on_frame(frame)` there (like a ROS subscriber callback): no thread hand-off, the lowest latency.
+    It runs once per frame, in order, and delays the frames behind it: keep it short or hand the
+    frame to your own thread. An exception from it is logged and counted in `callback_errors`; the
+    subscription goes on. `latest` and `frame_after` work as well.
+
+    Malformed payloads are counted in `malformed`, logged and skipped (never raised into Zenoh's
+    thread); `received` counts every arrival.
     """
 
-    def __init__(self, session: zenoh.Session, robot: str, name: str, on_demand: bool = False):
+    def __init__(
+        self,
+        session: zenoh.Session,
+        robot: str,
+        name: str,
+        on_demand: bool = False,
+        on_frame: Callable[[Frame], object] | None = None,
+    ):
+        if on_demand and on_frame is not None:
+            raise ValueError("on_frame needs a standing subscription, not on_demand")
         self.robot, self.name = robot, name
         self._session = session
         # on_demand: subscribe only while `frame_after` waits. A learner that needs one frame per
         # step then leaves the camera unmatched in between, and a driver that renders or encodes
         # only for matching subscribers (the simulator does) does no work for frames nobody reads.
         self.on_demand = on_demand
+        self._on_frame = on_frame
         self._cond = threading.Condition(threading.Lock())
         self._pending: zenoh.ZBytes | None = None  # newest payload, not decoded yet
         self._frame: Frame | None = None  # newest decoded frame
+        self._waiting = 0  # threads in `frame_after`'s wait: notify only then (notify_all is not free)
         self.received = 0
         self.malformed = 0
+        self.callback_errors = 0
         self._sub = None if on_demand else self._declare()
 
     def _declare(self) -> zenoh.Subscriber:
-        return self._session.declare_subscriber(image_key(self.robot, self.name), self._on_sample)
+        on_sample = self._on_sample if self._on_frame is None else self._on_sample_decode
+        return self._session.declare_subscriber(image_key(self.robot, self.name), on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         payload = sample.payload
@@ -245,7 +275,28 @@ class CameraSubscriber:
                 self._skip(f"short payload: {len(payload)} bytes, header alone is {HEADER_SIZE}")
                 return
             self._pending = payload
-            self._cond.notify_all()
+            if self._waiting:
+                self._cond.notify_all()
+
+    def _on_sample_decode(self, sample: zenoh.Sample) -> None:
+        try:
+            frame, error = decode_frame(sample.payload.to_bytes()), None
+        except ValueError as e:
+            frame, error = None, e
+        with self._cond:
+            self.received += 1
+            if frame is None:
+                self._skip(error)
+                return
+            self._frame = frame
+            if self._waiting:
+                self._cond.notify_all()
+        try:
+            self._on_frame(frame)
+        except Exception:
+            with self._cond:
+                self.callback_errors += 1
+            log.exception("%s: on_frame raised on frame %d", image_key(self.robot, self.name), frame.seq)
 
     def _skip(self, why: object) -> None:
         self.malformed += 1
@@ -257,8 +308,7 @@ class CameraSubscriber:
             data = self._pending.to_bytes()  # the one copy on this side; pixels are views of it
             self._pending = None
             try:
-                seq, stamp, w, h, enc = parse_header(data)
-                self._frame = Frame(seq, stamp, w, h, enc, decode_image(data, w, h, enc))
+                self._frame = decode_frame(data)
             except ValueError as e:
                 self._skip(e)
         return self._frame
@@ -296,7 +346,11 @@ class CameraSubscriber:
                         f"{self.robot}/cam/{self.name}: no frame captured after t={t:.6f} within {timeout:g} s "
                         f"(newest stamp seen: {newest}, {self.received} received, {self.malformed} malformed)"
                     )
-                self._cond.wait(remaining)
+                self._waiting += 1
+                try:
+                    self._cond.wait(remaining)
+                finally:
+                    self._waiting -= 1
 
     def info(self, timeout: float = 5.0) -> CameraInfo:
         """Ask the camera's `info` queryable; raises CameraTimeout without an answer in `timeout` s."""

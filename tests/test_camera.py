@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import struct
 import threading
 import time
 
@@ -11,6 +12,7 @@ import pytest
 from proc_camera import Proc, pattern
 
 from drivers.camera import (
+    ENCODINGS,
     HEADER_SIZE,
     CameraInfo,
     CameraPublisher,
@@ -18,6 +20,7 @@ from drivers.camera import (
     CameraTimeout,
     FrameTimeout,
     encode_frame,
+    image_key,
     parse_header,
 )
 from drivers.camera_config import CameraConfig
@@ -33,6 +36,11 @@ def proc(zenoh_endpoint, session):
         yield p
     finally:
         p.kill()
+
+
+def header(seq: int, w: int, h: int, encoding: str, n: int) -> bytes:
+    """A frame header as the wire format describes it (drivers/camera.py), written independently."""
+    return struct.pack("<4sBBHQdHHI", b"CFRM", 1, ENCODINGS.index(encoding), 0, seq, float(seq), w, h, n)
 
 
 def wait_until(cond, timeout: float = 20.0) -> None:
@@ -151,6 +159,8 @@ def test_header_round_trip_and_errors():
         parse_header(data + b"x")
     with pytest.raises(ValueError, match="version"):
         parse_header(data[:4] + b"\x02" + data[5:])
+    with pytest.raises(ValueError, match="no pixel bytes"):  # an empty JPEG
+        parse_header(header(7, 4, 3, "jpeg", 0))
 
 
 def test_publish_rejects_wrong_images(session):
@@ -195,3 +205,61 @@ def test_on_demand_subscriber_matches_only_while_waiting(session):
         finally:
             stop.set()
             thread.join()
+
+
+def test_on_frame_gets_every_frame_intact_in_order(session, proc):
+    frames = []
+    with CameraSubscriber(session, ROBOT, "left", on_frame=frames.append) as sub:
+        proc.cmd(f"camera left {W} {H} rgb8")
+        assert proc.cmd("frames left 40 100") == "ok 40"
+        wait_until(lambda: frames and frames[-1].seq == 40)
+        seqs = [f.seq for f in frames]
+        assert seqs == sorted(set(seqs)) and len(frames) == sub.received  # each arrival once, in order
+        for frame in frames:
+            assert frame.stamp == float(frame.seq) and (frame.width, frame.height, frame.encoding) == (W, H, "rgb8")
+            np.testing.assert_array_equal(frame.image, pattern(frame.seq, W, H))
+        assert sub.latest() is frames[-1] and sub.frame_after(39.0, timeout=1) is frames[-1]
+        assert sub.malformed == 0 and sub.callback_errors == 0
+
+
+def test_on_frame_errors_are_logged_and_counted(session, caplog):
+    seen = []
+
+    def on_frame(frame):
+        seen.append(frame.seq)
+        if frame.seq % 2:
+            raise RuntimeError(f"user bug on {frame.seq}")
+
+    caplog.set_level(logging.ERROR, logger="drivers.camera")
+    with (
+        CameraPublisher(session, ROBOT, "cb", CameraConfig(width=W, height=H)) as pub,
+        CameraSubscriber(session, ROBOT, "cb", on_frame=on_frame) as sub,
+    ):
+        wait_until(lambda: pub.subscribed)
+        for seq in range(1, 6):
+            pub.publish(pattern(seq, W, H), float(seq))
+        wait_until(lambda: sub.received == 5)
+        assert seen == [1, 2, 3, 4, 5] and sub.callback_errors == 3 and sub.malformed == 0
+        assert sub.latest().seq == 5
+    logged = [r for r in caplog.records if "on_frame raised" in r.getMessage()]
+    assert len(logged) == 3 and all(r.exc_info for r in logged)
+
+
+def test_on_frame_skips_malformed_payloads(session, caplog):
+    seen = []
+    good = encode_frame(1, 1.0, pattern(1, W, H))
+    bad = [good[:10], good[:4] + b"\x63" + good[5:], good[:-100], b"XXXX" + good[4:], header(2, W, H, "jpeg", 0)]
+    caplog.set_level(logging.WARNING, logger="drivers.camera")
+    with CameraSubscriber(session, ROBOT, "cb", on_frame=lambda f: seen.append(f.seq)) as sub:
+        key = image_key(ROBOT, "cb")
+        for payload in [good, *bad]:
+            session.put(key, payload)
+        wait_until(lambda: sub.received == 1 + len(bad))
+        assert seen == [1] and sub.malformed == len(bad) and sub.callback_errors == 0
+        assert sub.latest().seq == 1
+    assert len([r for r in caplog.records if "malformed" in r.getMessage()]) == len(bad)
+
+
+def test_on_frame_needs_a_standing_subscription(session):
+    with pytest.raises(ValueError, match="on_demand"):
+        CameraSubscriber(session, ROBOT, "cb", on_demand=True, on_frame=print)

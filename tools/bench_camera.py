@@ -1,25 +1,29 @@
 """Camera transport benchmark: CameraPublisher/CameraSubscriber against bare Zenoh, two processes, loopback.
 
 For each image size this process subscribes and a child process (this script, `--role pub`)
-publishes over three paths, measured in the same run and interleaved so that all see the same
+publishes over four paths, measured in the same run and interleaved so that all see the same
 machine load:
 
 - `bare`: Zenoh `put` of a reused bytearray the size of a frame; the subscriber's callback takes
   the payload's bytes (`to_bytes`, the least a consumer of the pixels must do).
 - `camera`: `CameraPublisher.publish(pub.buffer, t)`, the frame rendered in place in the
-  publisher's buffer (what the simulator does), received by a `CameraSubscriber`.
-- `copy`: `CameraPublisher.publish(rgb, t)` from a separate array (one more copy).
+  publisher's buffer (what the simulator does), received by a `CameraSubscriber` whose consumer
+  thread loops on `frame_after`.
+- `callback`: published as `camera`, received by a `CameraSubscriber(on_frame=...)`: the decoded
+  frame in Zenoh's callback thread, where bare's callback runs too (the like-for-like comparison).
+- `copy`: `CameraPublisher.publish(rgb, t)` from a separate array (one more copy), received as `camera`.
 
 Throughput: the publisher sends `--frames` payloads as fast as it can (at most `--seconds`), each
 path in turn, `--repeats` times (medians printed). `recv/s` is what reached the subscriber (bare:
-callbacks run; camera: `received`, arrivals kept as the newest frame). `got/s` is what a consumer
-thread looping on `frame_after(last stamp)` obtained decoded; a newest-frame subscriber skips what
-arrives while its consumer is busy, so `got/s` < `recv/s` under a flood is by design.
+callbacks run; camera, copy: `received`, arrivals kept as the newest frame; callback: `on_frame`
+calls). `got/s` is what the consumer obtained decoded: for camera and copy a thread looping on
+`frame_after(last stamp)`; a newest-frame subscriber skips what arrives while its consumer is busy,
+so `got/s` < `recv/s` under a flood is by design.
 
 Latency: `--pings` payloads paced at `--ping-hz`, the paths taking turns; one-way latency is the
-subscriber's `perf_counter()` once it holds the payload (bare: in the callback; camera: when
-`frame_after` returns the decoded frame in the consumer thread) minus the publisher's just before
-`put` (CLOCK_MONOTONIC is one clock for all processes of a Linux host).
+subscriber's `perf_counter()` once it holds the payload (bare: in the callback; callback: in
+`on_frame`; camera, copy: when `frame_after` returns the decoded frame in the consumer thread) minus
+the publisher's just before `put` (CLOCK_MONOTONIC is one clock for all processes of a Linux host).
 
 Goal (issue 3): camera throughput >= 80% of bare, latency p50 and p99 <= 1.2x bare.
 Usage: `.venv/bin/python tools/bench_camera.py [--sizes 320x240,640x480] [--repeats 5]`.
@@ -45,7 +49,7 @@ from drivers.camera_config import CameraConfig  # noqa: E402
 from drivers.zenoh_session import ZenohConfig, free_tcp_endpoint, open_session  # noqa: E402
 
 ROBOT = "bench"
-PATHS = ("bare", "camera", "copy")
+PATHS = ("bare", "camera", "callback", "copy")
 _STAMP = struct.Struct("<d")
 
 
@@ -66,7 +70,8 @@ class Sources:
             p: CameraPublisher(session, ROBOT, f"{w}x{h}-{p}", CameraConfig(width=w, height=h)) for p in PATHS[1:]
         }
         self.rgb = np.random.default_rng(0).integers(0, 256, (h, w, 3), np.uint8)
-        self.cams["camera"].buffer[...] = self.rgb
+        for p in ("camera", "callback"):
+            self.cams[p].buffer[...] = self.rgb
         self.payload = bytearray(HEADER_SIZE + self.rgb.nbytes)
 
     def wait_matched(self, timeout: float = 10.0) -> None:
@@ -81,8 +86,8 @@ class Sources:
         if path == "bare":
             _STAMP.pack_into(self.payload, 0, now)
             self.bare.put(self.payload)
-        elif path == "camera":
-            cam = self.cams["camera"]
+        elif path in ("camera", "callback"):
+            cam = self.cams[path]
             cam.publish(cam.buffer, now)
         else:
             self.cams["copy"].publish(self.rgb, now)
@@ -184,7 +189,10 @@ def bench_size(session, child: Child, w: int, h: int, args) -> dict:
     bare_sub = session.declare_subscriber(
         bare_key(w, h), lambda s: got["bare"].hit(_STAMP.unpack_from(s.payload.to_bytes())[0])
     )
-    subs = {p: CameraSubscriber(session, ROBOT, f"{w}x{h}-{p}") for p in PATHS[1:]}
+    subs = {p: CameraSubscriber(session, ROBOT, f"{w}x{h}-{p}") for p in ("camera", "copy")}
+    subs["callback"] = CameraSubscriber(
+        session, ROBOT, f"{w}x{h}-callback", on_frame=lambda f: got["callback"].hit(f.stamp)
+    )
     stop = threading.Event()
 
     def consume(sub: CameraSubscriber, meter: Meter) -> None:
@@ -197,7 +205,7 @@ def bench_size(session, child: Child, w: int, h: int, args) -> dict:
             meter.hit(frame.stamp)
             last = frame.stamp
 
-    consumers = [threading.Thread(target=consume, args=(subs[p], got[p])) for p in PATHS[1:]]
+    consumers = [threading.Thread(target=consume, args=(subs[p], got[p])) for p in ("camera", "copy")]
     for t in consumers:
         t.start()
     runs: dict[str, list[float]] = {f"{k} {p}": [] for p in PATHS for k in ("sent", "recv", "got")}
@@ -212,7 +220,7 @@ def bench_size(session, child: Child, w: int, h: int, args) -> dict:
                 )
                 time.sleep(0.3)  # let the last frames drain
                 runs[f"got {p}"].append(m.rate())
-                if p in subs:  # arrivals over the consumer's active span
+                if p in ("camera", "copy"):  # arrivals over the consumer's active span
                     runs[f"recv {p}"].append((subs[p].received - received0) / max(m.last - m.first, 1e-9))
                 else:
                     runs[f"recv {p}"].append(m.rate())
@@ -241,7 +249,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=2000, help="payloads per throughput run")
     ap.add_argument("--seconds", type=float, default=1.0, help="time bound of one throughput run")
     ap.add_argument("--repeats", type=int, default=5, help="throughput runs per path and size (median printed)")
-    ap.add_argument("--pings", type=int, default=1500, help="latency payloads per size, the paths taking turns")
+    ap.add_argument("--pings", type=int, default=2000, help="latency payloads per size, the paths taking turns")
     ap.add_argument("--ping-hz", type=float, default=300.0)
     args = ap.parse_args()
     if args.role == "pub":
