@@ -193,7 +193,9 @@ class CameraPublisher:
     def publish(self, rgb: np.ndarray, stamp: float) -> int:
         """Send one HxWx3 uint8 RGB frame captured at `stamp` (robot clock); returns its sequence number."""
         cfg = self.cfg
-        _check_rgb(rgb, cfg.width, cfg.height)
+        rendered_in_place = rgb is self._pixels  # our own buffer: shape and dtype are right, skip the check
+        if not rendered_in_place:
+            _check_rgb(rgb, cfg.width, cfg.height)
         with self._lock:
             self._seq += 1
             if cfg.encoding == "rgb8":
@@ -201,7 +203,7 @@ class CameraPublisher:
                 _HEADER.pack_into(
                     self._buf, 0, FRAME_MAGIC, FRAME_VERSION, 0, 0, self._seq, stamp, cfg.width, cfg.height, n
                 )
-                if rgb is not self._pixels:
+                if not rendered_in_place:
                     self._pixels[...] = rgb
                 self._pub.put(self._buf)
             else:
