@@ -307,7 +307,7 @@ class CameraSubscriber:
     def _newest(self) -> Frame | None:
         """Decode the pending payload if any; called with the condition held."""
         if self._pending is not None:
-            data = self._pending.to_bytes()  # the one copy on this side; pixels are views of it
+            data = self._pending.to_bytes()  # the one copy on this side (ZBytes has no buffer view); pixels view it
             self._pending = None
             try:
                 self._frame = decode_frame(data)
