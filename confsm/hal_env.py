@@ -16,6 +16,7 @@ import numpy as np
 
 from confsm.config import ExperimentConfig, TaskConfig
 from confsm.env import Transition
+from confsm.metrics import state_distance
 from confsm.vision import MarkerConfig, detect_marker
 from drivers.camera import CameraSubscriber
 from drivers.can.motion_control import MotionControl, MotionControlError
@@ -83,15 +84,15 @@ class FixatedState:
     gaze is where the hand is only while fixation holds the hand at the image centres).
 
     After `t` the marker is looked at every `poll` robot seconds, up to `wait`; the joints are read
-    once it is within `within` of `goal` (pixels, mean over the cameras), else the state is None.
+    once `dist(marker, goal) <= within`, else the state is None.
     """
 
-    def __init__(self, joints: JointState, marker: MarkerState, goal, within: float, wait: float, poll: float, clock):
-        self.joints, self.marker, self.goal = joints, marker, np.asarray(goal, float)
+    def __init__(self, joints: JointState, marker: MarkerState, goal, dist, within: float, wait: float, poll, clock):
+        self.joints, self.marker, self.goal, self.dist = joints, marker, np.asarray(goal, float), dist
         self.within, self.wait, self.poll, self.clock = within, wait, poll, clock
 
     def fixated(self, m: np.ndarray | None) -> bool:
-        return m is not None and float(np.linalg.norm((m - self.goal).reshape(-1, 2), axis=1).mean()) <= self.within
+        return m is not None and float(self.dist(m, self.goal)) <= self.within
 
     def read_after(self, t: float) -> np.ndarray | None:
         deadline = t + self.wait
@@ -210,10 +211,10 @@ class HalRobot:
             state = JointState(self.part(st.part), list(st.joints), self.clock, self.timeouts.frame)
             if st.fixated_within is not None:
                 f = exp.settlers()[task_name]
-                goal = exp.tasks[f].exploration.goal_state
-                poll = exp.interval(f)
+                marker, goal = self._marker(exp, f, task_name), exp.tasks[f].exploration.goal_state
+                dist = state_distance(exp.tasks[f])  # pixels, mean over the cameras
                 state = FixatedState(
-                    state, self._marker(exp, f, task_name), goal, st.fixated_within, st.fixated_wait, poll, self.clock
+                    state, marker, goal, dist, st.fixated_within, st.fixated_wait, exp.interval(f), self.clock
                 )
         return HalEnvironment(task, exp.interval(task_name), self.part(task.part), state, self.clock, self.timeouts)
 
