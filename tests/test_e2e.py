@@ -21,6 +21,7 @@ from drivers.zenoh_session import free_tcp_endpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 JAMES = ROOT / "configs/experiments/james_active.yaml"
+ICUB = ROOT / "configs/experiments/icub_fixation_reaching.yaml"
 WAIT = 240.0  # generous: the CI machine has two busy cores
 SMALL = [
     "--set=steps_per_epoch=6",
@@ -82,6 +83,29 @@ def test_confsm_run_embedded_james_writes_store_metrics_and_figures(tmp_path):
     for png in ("fig5_confidence_maps.png", "fig5_s_space.png"):
         assert (out / png).read_bytes()[:4] == b"\x89PNG"
     assert (out / "config.yaml").exists() and list((out / "checkpoints").glob("*.pt"))
+
+
+def test_confsm_run_embedded_icub_learns_fixation_then_reaching(tmp_path):
+    """The paper's order through the HAL: reaching's steps come after all of fixation's."""
+    out = tmp_path / "run"
+    small = ["epochs=1", "iterations=50", "tasks.fixation.steps_per_epoch=10", "tasks.reaching.steps_per_epoch=3"]
+    for t in ("fixation", "reaching"):
+        small += [f"tasks.{t}.evaluation.{k}" for k in ("targets=2", "steps=1", "prediction_samples=20")]
+    small.append("tasks.reaching.evaluation.settle_steps=1")
+    finish(confsm("run", str(ICUB), "--out", str(out), *[f"--set={o}" for o in small]))
+    stored = rows(out / "samples.sqlite")
+    fixation = [(r[1], r[2], r[3]) for r in stored if r[0] == "fixation"]
+    reaching = [(r[1], r[2], r[3]) for r in stored if r[0] == "reaching"]
+    assert [(e, k) for e, k, _ in fixation] == [(1, k) for k in range(10)]
+    assert [(e, k) for e, k, _ in reaching] == [(2, k) for k in range(3)]
+    assert max(t for *_, t in fixation) < min(t for *_, t in reaching)  # robot time: stage after stage
+    lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    own = {
+        n: [(m["epoch"], m["tasks"][n]["task_epoch"]) for m in lines if n in m["tasks"]]
+        for n in ("fixation", "reaching")
+    }
+    assert own == {"fixation": [(0, 0), (1, 1)], "reaching": [(1, 0), (2, 1)]}
+    assert "heldout_reach_error" in lines[-1]["tasks"]["reaching"]
 
 
 def test_learn_daemon_sigkilled_mid_epoch_resumes_without_losing_a_sample(tmp_path):
