@@ -44,10 +44,10 @@ tasks:
     joints: [r_shoulder_yaw, r_shoulder_pitch, r_elbow]
     # The paper's order: "The learning process of the object fixation was run firstly, followed by
     # the learning of the arm reaching." Reaching learns in epochs 21-40 while fixation, learned,
-    # keeps the hand at the image centres; in epochs 1-20 the arm babbles (nothing recorded) so the
-    # eyes see the hand in varied poses, as in the held-out build.
+    # keeps the hand at the image centres; in epochs 1-20 the arm holds still. (Babbling the arm
+    # then, for varied hand poses, took the hand out of the eyes' reach: docs/results.md, set 2.)
     after: fixation
-    waiting: babble
+    waiting: hold
     state:
       kind: joints
       part: head
