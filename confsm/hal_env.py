@@ -158,7 +158,7 @@ class HalRobot:
         self.robot, self.session, self.bus, self.clock = robot, session, bus, clock
         self.timeouts = timeouts or HalTimeouts()
         self.motion: dict[str, MotionControl] = {}
-        self.cameras: dict[tuple[str, str], CameraSubscriber] = {}
+        self.cameras: dict[str, CameraSubscriber] = {}
 
     def part(self, name: str) -> MotionControl:
         if name not in self.motion:
@@ -186,32 +186,32 @@ class HalRobot:
             self.motion[name] = mc
         return self.motion[name]
 
-    def camera(self, name: str, user: str = "") -> CameraSubscriber:
-        """The subscriber of camera `name` for `user`: a task thread waits on its own subscriber."""
-        if (name, user) not in self.cameras:
+    def camera(self, name: str) -> CameraSubscriber:
+        """The subscriber of camera `name`, shared by the task threads that read it."""
+        if name not in self.cameras:
             if name not in self.robot.cameras:
                 raise KeyError(
                     f"robot {self.robot.name} has no camera {name!r} (cameras: {sorted(self.robot.cameras)})"
                 )
             # One frame per step is all a task reads: subscribe only while waiting for it.
-            self.cameras[name, user] = CameraSubscriber(self.session, self.robot.name, name, on_demand=True)
-        return self.cameras[name, user]
+            self.cameras[name] = CameraSubscriber(self.session, self.robot.name, name, on_demand=True)
+        return self.cameras[name]
 
-    def _marker(self, exp: ExperimentConfig, task_name: str, user: str) -> MarkerState:
+    def _marker(self, exp: ExperimentConfig, task_name: str) -> MarkerState:
         st = exp.tasks[task_name].state
         marker = from_dict(MarkerConfig, st.marker_params, path=f"tasks.{task_name}.state.marker_params")
-        return MarkerState([self.camera(c, user) for c in st.cameras], marker, self.timeouts.frame)
+        return MarkerState([self.camera(c) for c in st.cameras], marker, self.timeouts.frame)
 
     def environment(self, exp: ExperimentConfig, task_name: str) -> HalEnvironment:
         task = exp.tasks[task_name]
         st = task.state
         if st.kind == "marker":
-            state = self._marker(exp, task_name, task_name)
+            state = self._marker(exp, task_name)
         else:
             state = JointState(self.part(st.part), list(st.joints), self.clock, self.timeouts.frame)
             if st.fixated_within is not None:
                 f = exp.settlers()[task_name]
-                marker, goal = self._marker(exp, f, task_name), exp.tasks[f].exploration.goal_state
+                marker, goal = self._marker(exp, f), exp.tasks[f].exploration.goal_state
                 dist = state_distance(exp.tasks[f])  # pixels, mean over the cameras
                 state = FixatedState(
                     state, marker, goal, dist, st.fixated_within, st.fixated_wait, exp.interval(f), self.clock

@@ -260,6 +260,8 @@ class CameraSubscriber:
         self._pending: zenoh.ZBytes | None = None  # newest payload, not decoded yet
         self._frame: Frame | None = None  # newest decoded frame
         self._waiting = 0  # threads in `frame_after`'s wait: notify only then (notify_all is not free)
+        self._demand = threading.Lock()  # on_demand: guards `_users` and declaring/undeclaring `_sub`
+        self._users = 0  # on_demand: threads inside `frame_after`
         self.received = 0
         self.malformed = 0
         self.callback_errors = 0
@@ -327,12 +329,18 @@ class CameraSubscriber:
         """
         if not self.on_demand:
             return self._wait_after(t, timeout)
-        self._sub = self._declare()
+        with self._demand:  # threads waiting at once share one subscription; the last one out ends it
+            self._users += 1
+            if self._sub is None:
+                self._sub = self._declare()
         try:
             return self._wait_after(t, timeout)
         finally:
-            self._sub.undeclare()
-            self._sub = None
+            with self._demand:
+                self._users -= 1
+                if not self._users:
+                    self._sub.undeclare()
+                    self._sub = None
 
     def _wait_after(self, t: float, timeout: float) -> Frame:
         deadline = time.monotonic() + timeout

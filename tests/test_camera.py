@@ -207,6 +207,48 @@ def test_on_demand_subscriber_matches_only_while_waiting(session):
             thread.join()
 
 
+def test_on_demand_subscriber_serves_threads_waiting_at_once(session):
+    """Tasks in several threads read one on-demand camera: they share the subscription, and it ends
+    when the last of them has its frame."""
+    cfg = CameraConfig(width=W, height=H)
+    stop = threading.Event()
+    with (
+        CameraPublisher(session, ROBOT, "shared", cfg) as pub,
+        CameraSubscriber(session, ROBOT, "shared", on_demand=True) as sub,
+    ):
+
+        def camera() -> None:
+            stamp = 0.0
+            while not stop.wait(0.001):
+                stamp += 1.0
+                if pub.subscribed:
+                    pub.publish(pattern(int(stamp), W, H), stamp)
+
+        def reader(out: list) -> None:
+            t = 0.0
+            try:
+                for _ in range(15):
+                    t = sub.frame_after(t, timeout=20).stamp
+                    out.append(t)
+            except Exception as e:  # noqa: BLE001 (reported by the assertion below)
+                out.append(e)
+
+        results = [[] for _ in range(4)]
+        threads = [threading.Thread(target=camera)] + [threading.Thread(target=reader, args=(r,)) for r in results]
+        for th in threads:
+            th.start()
+        try:
+            for th in threads[1:]:
+                th.join(60)
+        finally:
+            stop.set()
+            threads[0].join()
+        for r in results:
+            assert len(r) == 15 and all(isinstance(x, float) for x in r), r
+            assert r == sorted(r) and len(set(r)) == 15  # never an older frame
+        wait_until(lambda: not pub.subscribed)
+
+
 def test_on_frame_gets_every_frame_intact_in_order(session, proc):
     frames = []
     with CameraSubscriber(session, ROBOT, "left", on_frame=frames.append) as sub:
