@@ -204,8 +204,8 @@ class SensorimotorModels:
         """
         xs, ts = self._data(s, u, ds)
         eta = self.net.eta
+        before = {k: v.clone() for k, v in self.bank.state_dict().items()}
         for attempt in range(self.net.divergence_retries + 1):
-            before = {k: v.clone() for k, v in self.bank.state_dict().items()}
             self.bank.fit(xs, ts, iterations, self.net.batch_size, eta, rng)
             if all(bool(torch.isfinite(w).all()) for w in self.bank.parameters()):
                 return eta
