@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from confsm.config import TaskConfig
+from confsm.env import Environment
 
 BASELINE_MODES = ("motor_babbling", "goal_babbling")
 
@@ -97,7 +98,7 @@ class NNBaseline:
         if q_next is not None and s_next is not None:
             self.model.add(q_next, s_next)
 
-    def reach(self, env, goal: np.ndarray, steps: int) -> None:
+    def reach(self, env: Environment, goal: np.ndarray, steps: int) -> None:
         """Move to the inverse's posture for `goal` (no exploration noise); `steps` is unused (one shot)."""
         q = self.model.inverse(goal)
         if q is not None:

@@ -26,7 +26,7 @@ import torch
 from confsm.baselines import BASELINE_MODES, NearestNeighbourModel, NNBaseline
 from confsm.confidence import ConfidenceMap, GlobalConfidence, normalised
 from confsm.config import NetworkConfig, TaskConfig
-from confsm.env import Transition
+from confsm.env import Environment, Transition
 from confsm.exploration import Choice, Explorer
 from confsm.mlp import MLPBank, Scaler, SensorimotorModels, fit_with_retries
 from confsm.state_space import command_box, s_space_command
@@ -42,7 +42,17 @@ class ContextModels:
     without it they use `q_now`, the posture the learner last saw (so that the two-argument callers,
     the explorer and the held-out evaluator, keep working)."""
 
-    def __init__(self, state_low, state_high, motor_low, motor_high, joint_low, joint_high, net: NetworkConfig, seed=0):
+    def __init__(
+        self,
+        state_low: np.ndarray,
+        state_high: np.ndarray,
+        motor_low: np.ndarray,
+        motor_high: np.ndarray,
+        joint_low: np.ndarray,
+        joint_high: np.ndarray,
+        net: NetworkConfig,
+        seed: int = 0,
+    ):
         state_low, state_high = np.asarray(state_low, float), np.asarray(state_high, float)
         half = net.ds_fraction * (state_high - state_low)
         self.s, self.u, self.ds = Scaler(state_low, state_high), Scaler(motor_low, motor_high), Scaler(-half, half)
@@ -52,7 +62,7 @@ class ContextModels:
         self.q_now = (np.asarray(joint_low, float) + np.asarray(joint_high, float)) / 2
         self.bank = MLPBank([ns + nq + nm, ns + nq + ns], [ns, nm], net.hidden, net.tau, net.init_range, seed)
 
-    def _x(self, s, q, b, sb: Scaler) -> torch.Tensor:
+    def _x(self, s: np.ndarray, q: np.ndarray | None, b: np.ndarray, sb: Scaler) -> torch.Tensor:
         s, b = np.atleast_2d(s), np.atleast_2d(b)
         q = np.broadcast_to(self.q_now if q is None else np.atleast_2d(q), (len(s), len(self.q_now)))
         z = np.concatenate([self.s.to_unit(s), self.q.to_unit(q), sb.to_unit(b)], 1)
@@ -66,17 +76,19 @@ class ContextModels:
         y = self.u.from_unit(self.bank(PSI, self._x(s, q, ds, self.ds)).numpy().astype(float))
         return y[0] if np.ndim(s) == 1 else y
 
-    def _data(self, s, u, ds, q) -> tuple[list, list]:
-        def t(z):
+    def _data(self, s: np.ndarray, u: np.ndarray, ds: np.ndarray, q: np.ndarray) -> tuple[list, list]:
+        def t(z: np.ndarray) -> torch.Tensor:
             return torch.from_numpy(np.asarray(z, np.float32))
 
         return [self._x(s, q, u, self.u), self._x(s, q, ds, self.ds)], [t(self.ds.to_unit(ds)), t(self.u.to_unit(u))]
 
-    def fit(self, s, u, ds, q, iterations: int, rng: np.random.Generator) -> float:
+    def fit(
+        self, s: np.ndarray, u: np.ndarray, ds: np.ndarray, q: np.ndarray, iterations: int, rng: np.random.Generator
+    ) -> float:
         """As `SensorimotorModels.fit` (halving eta after a divergence), with the postures `q`."""
         return fit_with_retries(self.bank, self.net, *self._data(s, u, ds, q), iterations, rng)
 
-    def losses(self, s, u, ds, q) -> dict[str, float]:
+    def losses(self, s: np.ndarray, u: np.ndarray, ds: np.ndarray, q: np.ndarray) -> dict[str, float]:
         phi, psi = self.bank.mse(*self._data(s, u, ds, q))
         return {"phi": phi, "psi": psi}
 
@@ -91,7 +103,14 @@ class LocalLinearModels:
 
     bank = None
 
-    def __init__(self, motor_low, motor_high, joint_low, joint_high, net: NetworkConfig):
+    def __init__(
+        self,
+        motor_low: np.ndarray,
+        motor_high: np.ndarray,
+        joint_low: np.ndarray,
+        joint_high: np.ndarray,
+        net: NetworkConfig,
+    ):
         self.u_low, self.u_high = np.asarray(motor_low, float), np.asarray(motor_high, float)
         self.net, self.nm = net, len(motor_low)
         self.q_now = (np.asarray(joint_low, float) + np.asarray(joint_high, float)) / 2
@@ -114,7 +133,7 @@ class LocalLinearModels:
             self._cache[key] = np.linalg.solve(a, u.T @ ds).T  # ns x nm
         return self._cache[key]
 
-    def _rows(self, s, b, q):
+    def _rows(self, s: np.ndarray, b: np.ndarray, q: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         s2, b2 = np.atleast_2d(s), np.atleast_2d(b)
         q2 = np.broadcast_to(self.q_now if q is None else np.atleast_2d(q), (len(s2), self.nm))
         return s2, b2, q2
@@ -142,14 +161,16 @@ class LocalLinearModels:
             out[r] = u / over if over > 1 else u
         return out[0] if np.ndim(s) == 1 else out
 
-    def fit(self, s, u, ds, q, iterations: int, rng: np.random.Generator) -> float:
+    def fit(
+        self, s: np.ndarray, u: np.ndarray, ds: np.ndarray, q: np.ndarray, iterations: int, rng: np.random.Generator
+    ) -> float:
         from scipy.spatial import cKDTree
 
         self._q, self._u, self._ds = np.asarray(q, float), np.asarray(u, float), np.asarray(ds, float)
         self._tree, self._cache = cKDTree(self._q * self._w), {}
         return 0.0
 
-    def losses(self, s, u, ds, q) -> dict[str, float]:
+    def losses(self, s: np.ndarray, u: np.ndarray, ds: np.ndarray, q: np.ndarray) -> dict[str, float]:
         if self._tree is None:
             return {"phi": None, "psi": None}
         e = self.predict(np.asarray(s), np.asarray(u), np.asarray(q)) - np.asarray(ds)
@@ -237,7 +258,7 @@ class TaskLearner:
         g = self._episode_goal
         return Choice(s_space_command(self.models.control, s, g, command_box(self.cfg.motor)), "S", g)
 
-    def reach(self, env, goal: np.ndarray, steps: int) -> None:
+    def reach(self, env: Environment, goal: np.ndarray, steps: int) -> None:
         """Reach `goal` from where `env` is: `steps` S-space commands in closed loop (the posture read from
         `env` for a context model), or the baselines' one-shot inverse (workspace evaluation)."""
         if self.baseline is not None:
