@@ -42,6 +42,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -63,9 +64,7 @@ def bare_key(w: int, h: int) -> str:
 class Sources:
     """The child's three publishing paths for one image size."""
 
-    def __init__(self, session, w: int, h: int):
-        import zenoh
-
+    def __init__(self, session: zenoh.Session, w: int, h: int):
         self.bare = session.declare_publisher(
             bare_key(w, h), congestion_control=zenoh.CongestionControl.DROP, express=True
         )
@@ -186,7 +185,7 @@ class Meter:
         return (self.count - 1) / (self.last - self.first) if self.count > 1 and self.last > self.first else 0.0
 
 
-def bench_size(session, child: Child, w: int, h: int, args) -> dict:
+def bench_size(session: zenoh.Session, child: Child, w: int, h: int, args: argparse.Namespace) -> dict:
     """Medians of sent/recv/got rates per path, and latency percentiles (ms) per path."""
     got = {p: Meter() for p in PATHS}
     bare_sub = session.declare_subscriber(

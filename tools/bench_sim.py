@@ -26,7 +26,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from drivers.camera import CameraSubscriber, frames_after  # noqa: E402
 from drivers.clock import Clock  # noqa: E402
-from drivers.robot import load_robot  # noqa: E402
+from drivers.robot import RobotConfig, load_robot  # noqa: E402
 from drivers.zenoh_session import ZenohConfig, open_session  # noqa: E402
 from sim_bridge.daemon import SimBridge  # noqa: E402
 from sim_bridge.world import World  # noqa: E402
@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PAPER_ROBOT_SECONDS = 600  # E x K = 20 x 30 steps of dt = 1 s (paper, Table III)
 
 
-def bench_world(cfg, seconds: float) -> None:
+def bench_world(cfg: RobotConfig, seconds: float) -> None:
     with World(cfg) as w:
         substeps = max(1, round(1e-3 / w.sim.timestep))
         n, t0 = 0, time.perf_counter()
@@ -56,7 +56,7 @@ def bench_world(cfg, seconds: float) -> None:
                   f"{n / (time.perf_counter() - t0):,.0f} fps")  # fmt: skip
 
 
-def bench_bridge(cfg, seconds: float, cameras: str, lockstep: bool = False) -> float:
+def bench_bridge(cfg: RobotConfig, seconds: float, cameras: str, lockstep: bool = False) -> float:
     """cameras: "off" (nobody subscribes), "on" (one subscriber per camera all along) or "learner" (one
     frame per camera per robot second, through on-demand subscribers, as the learner takes them);
     `lockstep`: the world runs in lockstep with this client (then cameras must be "learner")."""
