@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import threading
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -21,8 +21,8 @@ import numpy as np
 
 from confsm.env import Transition
 from confsm.hal_env import CLIP_TOLERANCE_DEG
-from confsm.state_space import state_distance
-from confsm.vision import MarkerConfig, detect_marker
+from confsm.state_space import Distance, state_distance
+from confsm.vision import Detection, MarkerConfig, detect_marker
 from drivers.config import from_dict
 from drivers.robot import RobotConfig, load_object, load_robot
 
@@ -116,7 +116,13 @@ class DirectThreads:
 class MarkerState:
     """The marker's pixel position in each camera, concatenated; None if any view misses it."""
 
-    def __init__(self, robot: Any, cameras: list[str], marker, detect):
+    def __init__(
+        self,
+        robot: Any,
+        cameras: list[str],
+        marker: MarkerConfig,
+        detect: Callable[[np.ndarray, MarkerConfig], Detection | None],
+    ):
         self.robot, self.cameras, self.marker, self.detect = robot, cameras, marker, detect
 
     def read(self) -> np.ndarray | None:
@@ -143,7 +149,17 @@ class FixatedState:
     """A joint state read only once another task's marker state is within `within` of its goal, looked at
     every `poll` robot seconds up to `wait` (as confsm.hal_env.FixatedState)."""
 
-    def __init__(self, joints: JointState, marker: MarkerState, goal, dist, within, wait, poll, threads):
+    def __init__(
+        self,
+        joints: JointState,
+        marker: MarkerState,
+        goal: Sequence[float],
+        dist: Distance,
+        within: float,
+        wait: float,
+        poll: float,
+        threads: DirectThreads,
+    ):
         self.joints, self.marker, self.goal, self.dist = joints, marker, np.asarray(goal, float), dist
         self.within, self.wait, self.poll, self.threads = within, wait, poll, threads
 

@@ -9,15 +9,17 @@ Nothing here knows whether a simulator or a real robot answers.
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 
 import numpy as np
 
 from confsm.config import ExperimentConfig, TaskConfig
 from confsm.env import Transition
-from confsm.state_space import state_distance
+from confsm.state_space import Distance, state_distance
 from confsm.vision import MarkerConfig, detect_marker
 from drivers.camera import CameraSubscriber, frames_after
 from drivers.can.motion_control import MotionControl, MotionControlError, MotionNotConfirmed
+from drivers.clock import RobotTime
 from drivers.config import from_dict
 from drivers.robot_client import ClientTimeouts, RobotClient
 
@@ -50,7 +52,7 @@ class MarkerState:
 class JointState:
     """State = encoder angles of some joints (iCub reaching: the eyes' version, tilt, vergence)."""
 
-    def __init__(self, motion: MotionControl, joints: list[str], clock, timeout: float):
+    def __init__(self, motion: MotionControl, joints: list[str], clock: RobotTime, timeout: float):
         self.motion, self.joints, self.clock, self.timeout = motion, joints, clock, timeout
 
     def read_after(self, t: float) -> np.ndarray:
@@ -72,7 +74,17 @@ class FixatedState:
     once `dist(marker, goal) <= within`, else the state is None.
     """
 
-    def __init__(self, joints: JointState, marker: MarkerState, goal, dist, within: float, wait: float, poll, clock):
+    def __init__(
+        self,
+        joints: JointState,
+        marker: MarkerState,
+        goal: Sequence[float],
+        dist: Distance,
+        within: float,
+        wait: float,
+        poll: float,
+        clock: RobotTime,
+    ):
         self.joints, self.marker, self.goal, self.dist = joints, marker, np.asarray(goal, float), dist
         self.within, self.wait, self.poll, self.clock = within, wait, poll, clock
 
@@ -92,7 +104,15 @@ class FixatedState:
 class HalEnvironment:
     """One task's motor group and state on the robot (implements `confsm.env.Environment`)."""
 
-    def __init__(self, task: TaskConfig, interval: float, motion: MotionControl, state, clock, timeouts: HalTimeouts):
+    def __init__(
+        self,
+        task: TaskConfig,
+        interval: float,
+        motion: MotionControl,
+        state: MarkerState | JointState | FixatedState,
+        clock: RobotTime,
+        timeouts: HalTimeouts,
+    ):
         self.task, self.interval, self.motion, self.state, self.clock = task, interval, motion, state, clock
         self.timeouts = timeouts
         self.joints = list(task.joints)
