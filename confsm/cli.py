@@ -25,6 +25,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from confsm.compose import (
     find_heldouts,
@@ -38,6 +39,13 @@ from confsm.compose import (
 from drivers.config import ConfigError
 from drivers.robot import RobotConfig, load_robot
 
+if TYPE_CHECKING:
+    import zenoh
+
+    from confsm.config import ExperimentConfig
+    from confsm.record import McapLog
+    from drivers.liveliness import LivelinessWatcher
+
 log = logging.getLogger("confsm")
 
 
@@ -50,7 +58,7 @@ def wait_for_signal() -> None:
         pass
 
 
-def watch_clients(session, robot: str, own: str = "sim"):
+def watch_clients(session: zenoh.Session, robot: str, own: str = "sim") -> LivelinessWatcher:
     """Log learners (lockstep clients, `<robot>/alive/client-*`) and other daemons (not `own`, the robot
     side's own token) connecting and leaving."""
     from drivers.liveliness import LivelinessWatcher
@@ -64,7 +72,7 @@ def watch_clients(session, robot: str, own: str = "sim"):
     return LivelinessWatcher(session, robot, on_change)
 
 
-def cmd_sim(args) -> int:
+def cmd_sim(args: argparse.Namespace) -> int:
     robot_cfg = load_robot(args.robot, args.set)
     return serve_robot_side(robot_cfg, f"confsm sim: {robot_cfg.name} up ({robot_cfg.driver}, bus {robot_cfg.can.bus})")
 
@@ -86,7 +94,7 @@ def serve_robot_side(robot_cfg: RobotConfig, up: str) -> int:
 REAL_DRIVER = "drivers.real:RealRobot"  # `confsm robot`'s driver when a robot config names none
 
 
-def cmd_robot(args) -> int:
+def cmd_robot(args: argparse.Namespace) -> int:
     """A real robot's side: wall-clock time, liveliness and OpenCV cameras (`drivers/real.py`); the joints
     are real control cards on the configured bus, so nothing runs for them here."""
     import dataclasses
@@ -102,7 +110,7 @@ def cmd_robot(args) -> int:
 ROBOT_FILE = "robot.yaml"  # the resolved robot config beside a run folder's config.yaml
 
 
-def standalone(exp, exp_path: Path, robot) -> object:
+def standalone(exp: ExperimentConfig, exp_path: Path, robot: RobotConfig | None) -> ExperimentConfig:
     """The experiment config as a run folder keeps it: the robot is `robot.yaml` beside it (every
     override applied there) and the held-out sets are named by absolute path."""
     import dataclasses
@@ -127,7 +135,7 @@ def default_out(name: str) -> Path:
     return Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
-def same_config(path: Path, cfg) -> bool:
+def same_config(path: Path, cfg: ExperimentConfig) -> bool:
     """Whether the run folder's config.yaml is `cfg` but for `epochs` (what a resume may change)."""
     import yaml
 
@@ -137,7 +145,7 @@ def same_config(path: Path, cfg) -> bool:
     return {k: v for k, v in saved.items() if k != "epochs"} == {k: v for k, v in mine.items() if k != "epochs"}
 
 
-def run_learner(args, embedded: bool) -> int:
+def run_learner(args: argparse.Namespace, embedded: bool) -> int:
     exp_path, exp, robot_over = load_experiment_args(args)
     out = Path(args.out) if args.out else default_out(exp.name)
     what = "embedded run" if embedded else "learner"
@@ -178,7 +186,7 @@ def run_learner(args, embedded: bool) -> int:
     return 0
 
 
-def _start_record(path: str, robot, stack: contextlib.ExitStack, store_path: Path) -> None:
+def _start_record(path: str, robot: RobotConfig | None, stack: contextlib.ExitStack, store_path: Path) -> None:
     """A run's recording: the CAN frames and joint angles on the robot's bus while it runs (none for the
     planar arm), then the learner's steps from the store, also when the run fails."""
     from confsm.record import McapLog, RobotRecorder, robot_metadata
@@ -192,7 +200,7 @@ def _start_record(path: str, robot, stack: contextlib.ExitStack, store_path: Pat
         stack.callback(RobotRecorder(out, robot, None, bus).close)
 
 
-def _finish_record(out, store_path: Path) -> None:
+def _finish_record(out: McapLog, store_path: Path) -> None:
     from confsm.record import write_steps
     from confsm.store import SampleStore
 
@@ -206,7 +214,7 @@ def _finish_record(out, store_path: Path) -> None:
     print(f"confsm: recorded {out.path} ({out.path.stat().st_size} bytes: {counts})", flush=True)
 
 
-def cmd_record(args) -> int:
+def cmd_record(args: argparse.Namespace) -> int:
     from confsm.record import record_robot
     from confsm.vision import MarkerConfig
     from drivers.can.bus import make_bus
@@ -229,7 +237,7 @@ def cmd_record(args) -> int:
     return 0
 
 
-def cmd_replay(args) -> int:
+def cmd_replay(args: argparse.Namespace) -> int:
     from confsm.record import read_robot_config, replay
     from drivers import config as _config
     from drivers.can.bus import make_bus
@@ -253,7 +261,7 @@ def cmd_replay(args) -> int:
     return 0
 
 
-def cmd_view(args) -> int:
+def cmd_view(args: argparse.Namespace) -> int:
     from confsm.view import RobotView, close_stream, open_stream
     from drivers.can.bus import make_bus
     from drivers.zenoh_session import open_session
@@ -279,7 +287,7 @@ def cmd_view(args) -> int:
     return 0
 
 
-def cmd_heldout(args) -> int:
+def cmd_heldout(args: argparse.Namespace) -> int:
     from confsm.heldout import write_heldouts
 
     exp_path, exp, robot_over = load_experiment_args(args)
@@ -290,11 +298,11 @@ def cmd_heldout(args) -> int:
     return 0
 
 
-def cmd_run(args) -> int:
+def cmd_run(args: argparse.Namespace) -> int:
     return run_learner(args, embedded=True)
 
 
-def cmd_learn(args) -> int:
+def cmd_learn(args: argparse.Namespace) -> int:
     return run_learner(args, embedded=False)
 
 
