@@ -2,12 +2,17 @@
 
 A DBC message has one length, and a polling ID carries commands of several lengths: the
 polling messages have their longest command's length, and a command's own length is where
-its last signal ends (tools/gen_dbc.py). `decode` and `encode` below hold frames to exactly
-that length; broadcasts and bootloader frames need nothing but plain strict cantools.
+its last signal ends (tools/gen_dbc.py, `drivers.can.monitor.frame_length`). `decode` and
+`encode` below hold frames to exactly that length, as `python -m drivers.can.monitor` does;
+broadcasts and bootloader frames need nothing but plain strict cantools.
 """
 
 import argparse
+import os
 import runpy
+import shutil
+import subprocess
+import sys
 import time
 import uuid
 from pathlib import Path
@@ -16,17 +21,18 @@ from unittest import mock
 import can
 import cantools
 import pytest
-from cantools.database.can import Message
 from cantools.database.errors import DecodeError
 from cantools.subparsers import monitor
 from hypothesis import given
 from hypothesis import strategies as st
 from test_can_protocol import layout_values
+from transport_rigs import WAIT, free_zenoh_channel
 
 from drivers.can import protocol as p
 from drivers.can.backend import IdealJoint
 from drivers.can.card import MotorCard, cards_for
 from drivers.can.config import JointConfig
+from drivers.can.monitor import Monitor, frame_length
 from drivers.can.motion_control import MotionControl
 from drivers.can.rack import CardRack
 
@@ -42,16 +48,6 @@ def db():
 def test_dbc_on_disk_is_what_the_tool_generates():
     gen = runpy.run_path(str(ROOT / "tools" / "gen_dbc.py"))
     assert DBC.read_text() == gen["dbc_text"](), "run: python tools/gen_dbc.py"
-
-
-def frame_length(message: Message, data: bytes) -> int:
-    """The length the DBC gives this frame: the message's, or where the frame's command's last signal ends."""
-    if not message.is_multiplexed():
-        return message.length
-    mux = next(s for s in message.signals if s.is_multiplexer)
-    code = (int.from_bytes(data, "little") >> mux.start) & ((1 << mux.length) - 1)
-    used = [s for s in message.signals if s.multiplexer_ids is None or code in s.multiplexer_ids]
-    return -(-max(s.start + s.length for s in used) // 8)
 
 
 def decode(db, msg: can.Message, decode_choices: bool = False) -> dict:
@@ -273,8 +269,8 @@ def test_frames_cantools_encodes_drive_a_card(db):
     assert sent == set(p.COMMANDS)
 
 
-def test_cantools_monitor_decodes_every_frame_of_its_dbc_length(host_session):
-    """cantools monitor's own decoding (its curses screen and bus stubbed out) of the host session."""
+def stubbed_monitor(cls: type[monitor.Monitor]) -> monitor.Monitor:
+    """A monitor of class `cls` on the DBC, its curses screen and bus stubbed out."""
     parser = argparse.ArgumentParser()
     monitor.add_subparser(parser.add_subparsers())
     args = parser.parse_args(["monitor", "-i", "virtual", "-c", "unused", str(DBC)])
@@ -287,7 +283,12 @@ def test_cantools_monitor_decodes_every_frame_of_its_dbc_length(host_session):
         mock.patch("can.cli.create_bus_from_namespace"),
         mock.patch("can.Notifier"),
     ):
-        mon = monitor.Monitor(screen, args)
+        return cls(screen, args)
+
+
+def test_cantools_monitor_decodes_every_frame_of_its_dbc_length(host_session):
+    """cantools monitor's own decoding (its curses screen and bus stubbed out) of the host session."""
+    mon = stubbed_monitor(monitor.Monitor)
     db = cantools.database.load_file(str(DBC))
     full = [m for m in host_session if len(m.data) == db.get_message_by_frame_id(m.arbitration_id).length]
     # Every broadcast and bootloader frame, and the polling frames as long as their message (7 bytes).
@@ -295,3 +296,82 @@ def test_cantools_monitor_decodes_every_frame_of_its_dbc_length(host_session):
     assert {(0, 2), (0, 0), (1, 1), (1, 3), (7, 0), (7, 15)} <= kinds
     results = {mon.try_update_message(m) for m in full}
     assert results == {monitor.MessageFormattingResult.Ok}
+
+
+def monitor_name(msg: can.Message) -> str:
+    """The line protocol.py's decoding says the monitor should show this frame under."""
+    cls, src, low = p.parse_id(msg.arbitration_id)
+    if cls == p.MsgClass.PERIODIC_MC:
+        return f"{p.Periodic(low).name}_B{src}"
+    if cls == p.MsgClass.BOOTLOADER:
+        return "BOOT_DISCOVER" if low == p.BROADCAST else f"BOOT_REPLY_B{src}"
+    if low == p.HOST:
+        return f"MC_REPLY_B{src} :: CMD={p.decode_reply(msg).cmd.name}"
+    return f"MC_CMD_B{low} :: CMD={p.decode_request(msg).cmd.name}"
+
+
+def test_drivers_monitor_decodes_and_names_every_frame_of_a_session(host_session):
+    """python -m drivers.can.monitor's decoding, through its queue as on a bus, of every frame of the session."""
+    mon = stubbed_monitor(Monitor)
+    short = [m for m in host_session if len(m.data) < 7 and p.parse_id(m.arbitration_id)[0] == p.MsgClass.POLLING_MC]
+    assert short, "the session has polling frames shorter than their message"
+    for msg in host_session:
+        mon.on_message_received(msg)
+    assert mon.update_messages()
+    assert (mon._received, mon._discarded, mon._errors) == (len(host_session), 0, 0)
+    assert mon._messages_with_error == set()
+    assert set(mon._formatted_messages) == {monitor_name(m) for m in host_session}
+    lines = [line for m in mon._formatted_messages.values() for line in m]
+    assert "GET_ENCODER_POSITION_ticks" in "\n".join(lines) and "undecoded" not in "\n".join(lines)
+
+
+def test_drivers_monitor_flags_frames_of_another_length():
+    mon = stubbed_monitor(Monitor)
+    move = p.encode_request(2, p.Cmd.POSITION_MOVE, 0, target=100, speed=10)
+    mode = p.encode_request(2, p.Cmd.SET_CONTROL_MODE, 0, mode=p.ControlMode.POSITION)
+    bad = [bytes(move.data)[:6], bytes(move.data) + b"\0", bytes(mode.data).ljust(7, b"\0"), b""]
+    for data in bad:
+        msg = can.Message(arbitration_id=move.arbitration_id, data=data, is_extended_id=False)
+        assert mon.try_update_message(msg) == monitor.MessageFormattingResult.DecodeError, data
+    assert mon.try_update_message(mode) == monitor.MessageFormattingResult.Ok
+
+
+@pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux")
+def test_drivers_monitor_under_tmux_shows_a_zenoh_session_with_no_errors(host_session):
+    """The command itself, in a terminal, watching the session's frames sent on a zenoh bus."""
+    channel = free_zenoh_channel("mon")
+    tmux = ["tmux", "-f", "/dev/null", "-L", f"confsm-{uuid.uuid4().hex[:8]}"]
+    cmd = f"{sys.executable} -m drivers.can.monitor --single-line -i zenoh -c {channel} {DBC}; sleep {WAIT}"
+    env = {k: v for k, v in os.environ.items() if k not in ("LINES", "COLUMNS")}  # curses would take them
+    subprocess.run([*tmux, "new-session", "-d", "-x", "200", "-y", "80", "-c", str(ROOT), cmd], check=True, env=env)
+
+    def screen() -> str:
+        return subprocess.run([*tmux, "capture-pane", "-p"], capture_output=True, text=True, check=True).stdout
+
+    def wait_for(text: str) -> str:
+        deadline = time.monotonic() + WAIT
+        while text not in (shown := screen()):
+            assert time.monotonic() < deadline, f"no {text!r} on the monitor's screen:\n{shown}"
+            time.sleep(0.2)
+        return shown
+
+    try:
+        with can.Bus(interface="zenoh", channel=channel) as bus:
+            probe = p.encode_discovery()  # until the monitor's subscription is routed
+            deadline = time.monotonic() + WAIT
+            while "BOOT_DISCOVER(" not in (shown := screen()):
+                assert time.monotonic() < deadline, f"the monitor shows no probe:\n{shown}"
+                bus.send(probe)
+                time.sleep(0.2)
+            for msg in host_session:
+                bus.send(msg)
+            # frames of one sender arrive in order: once the last one shows, every one was decoded
+            bus.send(p.encode_discovery_reply(p.BoardInfo(14, p.BoardType.MC4, 1, 2, 3)))
+            shown = wait_for("BOOT_REPLY_B14(")
+    finally:
+        subprocess.run([*tmux, "kill-server"], check=False)
+    assert "Discarded: 0, Errors: 0" in shown, shown
+    received = int(shown.split("Received: ")[1].split(",")[0])
+    assert received >= len(host_session) + 2, shown
+    missing = {name for name in map(monitor_name, host_session) if f"  {name}(" not in shown}
+    assert missing == set(), shown

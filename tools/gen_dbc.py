@@ -23,9 +23,12 @@ error-status and firmware replies) decode strictly, in `cantools monitor` too, a
 cantools-encoded POSITION_MOVE is a valid frame. Every signal sits at its true position, so
 a command's frame ends where its last signal does (byte 1 without fields; each polling
 message's comment lists the lengths): cut a cantools-encoded frame there before sending it,
-and hold a received frame to that length, then pad it to 7 to decode it (tests/test_dbc.py,
-`encode` and `decode`). Padding commands on the bus is no way out: a board rejects a
-command of another length as malformed.
+and hold a received frame to that length, then pad it to 7 to decode it
+(`drivers.can.monitor.frame_length`). `python -m drivers.can.monitor` is `cantools monitor`
+with that rule and shows every frame; plain `cantools monitor` says "too short" for the
+shorter polling frames. Padding commands on the bus is no way out: a board rejects a
+command of another length as malformed. Nor is a polling message as long as its shortest
+command: its signals would not fit, so every strict load of the DBC would fail.
 """
 
 from __future__ import annotations
@@ -108,7 +111,7 @@ def _polling_message(board: int, replies: bool) -> Message:
         signals,
         sender,
         f"Polling {what}: a frame is as long as its command (where the command's last signal ends), "
-        f"not as this message. Bytes: {lengths}.",
+        f"not as this message (python -m drivers.can.monitor decodes every length). Bytes: {lengths}.",
     )
 
 
