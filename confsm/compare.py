@@ -441,13 +441,3 @@ def run(args: argparse.Namespace) -> int:
     for f in res["failed"]:
         print(f"  FAILED {f['arm']} seed {f['seed']}: {f['error']}", file=sys.stderr)
     return 1 if res["failed"] else 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="confsm compare", description=__doc__.splitlines()[0])
-    add_arguments(p)
-    return run(p.parse_args(argv))
-
-
-if __name__ == "__main__":
-    sys.exit(main())
