@@ -25,7 +25,7 @@ import threading
 import time
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
 import numpy as np
@@ -34,6 +34,13 @@ from drivers import config as _config
 from drivers.camera import CameraSubscriber, Frame, encode_frame, image_key
 from drivers.can import protocol as p
 from drivers.clock import Tick, clock_key
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from confsm.store import StepRecord
+    from confsm.vision import MarkerConfig
+    from drivers.robot import RobotConfig
 
 log = logging.getLogger("confsm.record")
 
@@ -200,7 +207,7 @@ class McapLog:
         self.close()
 
 
-def robot_metadata(robot_cfg) -> dict[str, dict[str, str]]:
+def robot_metadata(robot_cfg: RobotConfig) -> dict[str, dict[str, str]]:
     from confsm.compose import robot_dict
 
     return {"robot": {"name": robot_cfg.name, "config": json.dumps(robot_dict(robot_cfg))}}
@@ -249,7 +256,14 @@ class RobotRecorder:
     Nothing is sent: cameras and the clock are plain subscribers, the bus only receives.
     """
 
-    def __init__(self, out: McapLog, robot_cfg, session=None, bus: can.BusABC | None = None, marker=None):
+    def __init__(
+        self,
+        out: McapLog,
+        robot_cfg: RobotConfig,
+        session: zenoh.Session | None = None,
+        bus: can.BusABC | None = None,
+        marker: MarkerConfig | None = None,
+    ):
         self.out, self.cfg, self.bus, self.marker = out, robot_cfg, bus, marker
         self.robot = robot_cfg.name
         self._stop = threading.Event()
@@ -286,7 +300,7 @@ class RobotRecorder:
 
         return on_frame
 
-    def _on_tick(self, sample) -> None:
+    def _on_tick(self, sample: zenoh.Sample) -> None:
         try:
             tick = Tick.decode(bytes(sample.payload.to_bytes()))
         except Exception:  # noqa: BLE001 (a malformed tick is skipped, never raised into Zenoh)
@@ -342,11 +356,11 @@ class RobotRecorder:
         self.close()
 
 
-def _vec(v) -> list[float] | None:
+def _vec(v: np.ndarray | None) -> list[float] | None:
     return None if v is None else [float(x) for x in v]
 
 
-def step_message(rec) -> dict:
+def step_message(rec: StepRecord) -> dict:
     """A stored step (`confsm.store.StepRecord`) as a `confsm.LearnerStep` message."""
     return {
         "task": rec.task,
@@ -377,7 +391,14 @@ def write_steps(out: McapLog, records: Iterable) -> int:
     return n
 
 
-def record_robot(robot_cfg, path: str | Path, duration: float | None, session, bus, marker=None) -> dict[str, int]:
+def record_robot(
+    robot_cfg: RobotConfig,
+    path: str | Path,
+    duration: float | None,
+    session: zenoh.Session,
+    bus: can.BusABC,
+    marker: MarkerConfig | None = None,
+) -> dict[str, int]:
     """Record `robot_cfg`'s robot through `session` and `bus` for `duration` wall seconds (None: until
     SIGINT/SIGTERM or KeyboardInterrupt); returns the message count per topic."""
     with McapLog(path, robot_metadata(robot_cfg)) as out:
@@ -412,12 +433,12 @@ def read_robot_config(path: str | Path):
 
 def replay(
     path: str | Path,
-    session=None,
+    session: zenoh.Session | None = None,
     bus: can.BusABC | None = None,
     robot: str | None = None,
     speed: float | None = 1.0,
     stop: threading.Event | None = None,
-    robot_cfg=None,
+    robot_cfg: RobotConfig | None = None,
 ) -> dict[str, int]:
     """Publish a recording's camera frames and clock (on `session`) and CAN frames (on `bus`) in log-time
     order, paced at `speed` x robot time (None: as fast as possible), under robot name `robot` (default:

@@ -19,7 +19,7 @@ import os
 import sqlite3
 import threading
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
 import numpy as np
@@ -27,13 +27,21 @@ import numpy as np
 from drivers.camera import CameraSubscriber, Frame
 from drivers.can import protocol as p
 
+if TYPE_CHECKING:
+    import rerun as rr
+    import zenoh
+
+    from confsm.config import ExperimentConfig
+    from confsm.vision import MarkerConfig
+    from drivers.robot import RobotConfig
+
 log = logging.getLogger("confsm.view")
 
 TIMELINE = "robot_time"
 RRD_MAGIC = b"RRF2"  # an .rrd file's first bytes (Rerun's encoded stream header)
 
 
-def open_stream(app: str, save: str | Path | None):
+def open_stream(app: str, save: str | Path | None) -> rr.RecordingStream:
     """A Rerun recording stream to `save` (an .rrd), or to a spawned viewer when there is a display."""
     import rerun as rr
 
@@ -49,7 +57,7 @@ def open_stream(app: str, save: str | Path | None):
     return rec
 
 
-def close_stream(rec) -> None:
+def close_stream(rec: rr.RecordingStream) -> None:
     """Flush and end the stream: an .rrd file gets its footer (the index Rerun's readers use)."""
     rec.flush()
     rec.disconnect()
@@ -58,7 +66,14 @@ def close_stream(rec) -> None:
 class RobotView:
     """Logs a robot's cameras (with the marker `detect_marker` finds) and joints to a Rerun stream."""
 
-    def __init__(self, rec, robot_cfg, session=None, bus: can.BusABC | None = None, marker=None):
+    def __init__(
+        self,
+        rec: rr.RecordingStream,
+        robot_cfg: RobotConfig,
+        session: zenoh.Session | None = None,
+        bus: can.BusABC | None = None,
+        marker: MarkerConfig | None = None,
+    ):
         from confsm.vision import MarkerConfig
 
         self.rec, self.robot, self.bus = rec, robot_cfg.name, bus
@@ -150,7 +165,9 @@ class RunView:
     task (rebuilt from the stored per-cell confidences), its mode and confidence. `poll()` logs what is
     new; `start()` polls from a thread every `period` s until `close()`."""
 
-    def __init__(self, rec, store_path: str | Path, grids: dict[str, tuple[int, ...]], period: float = 0.5):
+    def __init__(
+        self, rec: rr.RecordingStream, store_path: str | Path, grids: dict[str, tuple[int, ...]], period: float = 0.5
+    ):
         self.rec, self.path, self.period = rec, Path(store_path), period
         self.maps = {task: np.zeros(int(np.prod(g))) for task, g in grids.items()}
         self.grids = dict(grids)
@@ -223,7 +240,7 @@ class RunView:
         self.poll()
 
 
-def confidence_grids(exp) -> dict[str, tuple[int, ...]]:
+def confidence_grids(exp: ExperimentConfig) -> dict[str, tuple[int, ...]]:
     """Each task's confidence grid shape (a global confidence is a 1-cell grid)."""
     out: dict[str, tuple[int, ...]] = {}
     for name, task in exp.tasks.items():
