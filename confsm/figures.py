@@ -5,7 +5,8 @@
 - `fig5_s_space.png`: S-space steps per epoch.
 - `confidence.png`: mean map confidence, global confidence and confidence coverage per epoch.
 `write_comparison` puts several runs side by side (the paper's four columns: prediction/active,
-control/active, prediction/passive, control/passive). Maps are drawn for 2-D states only.
+control/active, prediction/passive, control/passive). Maps are drawn for 2-D states only, over the
+task's state box in its unit (pixels, image y down, for a marker; degrees for joint angles).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from confsm.run_folder import read_confidence, read_config, read_metrics  # noqa: E402
@@ -32,39 +34,77 @@ def figure_epochs(last: int) -> list[int]:
     return sorted({int(round(v)) for v in np.linspace(0, last, 5)})
 
 
-def _maps(columns: list[tuple[str, dict, str, dict]], path: Path) -> Path | None:
-    """`columns`: (title, run config, task, confidence arrays); one column per prediction/control map."""
+def state_unit(task_cfg: dict) -> str:
+    """The unit of a task's state, and so of its reaching and prediction errors: px (marker) or deg (joints)."""
+    return "px" if task_cfg["state"]["kind"] == "marker" else "deg"
+
+
+def map_axes(task_cfg: dict) -> tuple[list[float], str, str, str]:
+    """A 2-D state's (imshow extent, origin, x label, y label): a camera image's pixels with y down, or two angles."""
+    lo, hi, st = task_cfg["state_low"], task_cfg["state_high"], task_cfg["state"]
+    if st["kind"] == "marker":
+        cam = st["cameras"][0]
+        return [lo[0], hi[0], hi[1], lo[1]], "upper", f"{cam} x (px)", f"{cam} y (px)"
+    a, b = st["joints"][:2]
+    return [lo[0], hi[0], lo[1], hi[1]], "lower", f"{a} (deg)", f"{b} (deg)"
+
+
+def save(fig: Figure, path: Path) -> Path:
+    """Write `fig` as a PNG and free it."""
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def maps_figure(columns: list[tuple[str, dict, str, dict]]) -> Figure | None:
+    """Fig. 5 left; `columns`: (title, run config, task, confidence arrays), a prediction and a control map each.
+
+    None when no task has a 2-D state. Every map has the state box's axes; the outer ones are labelled.
+    """
     cols = []
     for title, cfg, task, conf in columns:
         if f"{task}.control" not in conf or conf[f"{task}.control"].ndim != 3:
             continue  # not a 2-D state
-        t = cfg["tasks"][task]
-        extent = [t["state_low"][0], t["state_high"][0], t["state_high"][1], t["state_low"][1]]
+        axes_of = map_axes(cfg["tasks"][task])
         for kind in ("prediction", "control"):
-            cols.append((f"{kind}\n{title}", conf[f"{task}.epochs"], conf[f"{task}.{kind}"], extent))
+            cols.append((f"{kind}\n{title}", conf[f"{task}.epochs"], conf[f"{task}.{kind}"], axes_of))
     if not cols:
         return None
     last = min(int(c[1][-1]) for c in cols)
     epochs = figure_epochs(last)
     fig, axes = plt.subplots(
-        len(epochs), len(cols), figsize=(1.8 * len(cols) + 1.0, 1.4 * len(epochs) + 0.4), layout="constrained"
+        len(epochs),
+        len(cols),
+        figsize=(1.9 * len(cols) + 1.6, 1.45 * len(epochs) + 0.9),
+        layout="constrained",
+        sharex="col",
+        sharey="col",
     )
     axes = np.atleast_2d(axes).reshape(len(epochs), len(cols))
-    for j, (title, eps, maps, extent) in enumerate(cols):
+    for j, (title, eps, maps, (extent, origin, xlabel, ylabel)) in enumerate(cols):
+        new_box = j == 0 or extent != cols[j - 1][3][0]  # y tick labels where the box changes
         for i, e in enumerate(epochs):
             ax = axes[i, j]
             k = int(np.flatnonzero(eps == e)[-1])
-            im = ax.imshow(maps[k].T, cmap="gray", vmin=0.0, vmax=1.0, extent=extent, interpolation="nearest")
-            ax.set_xticks([])
-            ax.set_yticks([])
+            im = ax.imshow(
+                maps[k].T, cmap="gray", vmin=0.0, vmax=1.0, extent=extent, origin=origin, interpolation="nearest"
+            )
+            ax.xaxis.set_major_locator(MaxNLocator(3))
+            ax.yaxis.set_major_locator(MaxNLocator(3))
+            ax.tick_params(labelsize=6, labelbottom=i == len(epochs) - 1, labelleft=new_box)
             if i == 0:
                 ax.set_title(title, fontsize=8)
-            if j == 0:
-                ax.set_ylabel(f"epoch {e}", fontsize=8)
+            if i == len(epochs) - 1:
+                ax.set_xlabel(xlabel, fontsize=7)
+            if new_box:
+                ax.set_ylabel(f"epoch {e}\n{ylabel}" if j == 0 else ylabel, fontsize=7)
     fig.colorbar(im, ax=axes, shrink=0.6, label="confidence")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return fig
+
+
+def _maps(columns: list[tuple[str, dict, str, dict]], path: Path) -> Path | None:
+    fig = maps_figure(columns)
+    return None if fig is None else save(fig, path)
 
 
 def task_lines(metrics: list[dict], task: str) -> list[tuple[int, dict]]:
@@ -86,9 +126,7 @@ def _s_space(series: list[tuple[str, list[dict], str]], path: Path) -> Path:
     if len(series) > 1:
         ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def _confidence(series: list[tuple[str, list[dict], str]], path: Path) -> Path:
@@ -113,9 +151,7 @@ def _confidence(series: list[tuple[str, list[dict], str]], path: Path) -> Path:
         ax.set_ylim(0, 1)
         ax.legend(fontsize=6)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def write_run_figures(run_dir: str | Path) -> list[Path]:

@@ -28,8 +28,10 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.artist import Artist  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 
-from confsm.figures import write_comparison, write_run_figures  # noqa: E402
+from confsm.figures import save, state_unit, write_comparison, write_run_figures  # noqa: E402
 from confsm.run_folder import STORE, eval_files, read_config, read_metrics  # noqa: E402
 from confsm.state_space import default_tolerance  # noqa: E402
 from confsm.store import SampleStore  # noqa: E402
@@ -142,12 +144,12 @@ def fig_prediction(run: Run, task: str, path: Path, trials: int = 12) -> Path | 
     err = np.linalg.norm(z["pred_hat"] - z["pred_ds"], axis=1)
     axes[0, 0].legend(fontsize=7, loc="best")
     fig.suptitle(
-        f"{run.label}, {task}: prediction trials, epoch {epoch}\nheld-out mean error {err.mean():.2f}", fontsize=9
+        f"{run.label}, {task}: prediction trials, epoch {epoch}\n"
+        f"held-out mean error {err.mean():.2f} {state_unit(run.cfg['tasks'][task])}",
+        fontsize=9,
     )
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def fig_reaching(run: Run, task: str, path: Path) -> Path | None:
@@ -158,6 +160,7 @@ def fig_reaching(run: Run, task: str, path: Path) -> Path | None:
     epoch, z = ev
     vs = views(run.cfg["tasks"][task])
     rate = run.last(task).get("heldout_reach_success")
+    unit = state_unit(run.cfg["tasks"][task])
     fig, axes = plt.subplots(1, len(vs), figsize=(max(5.6, 4.2 * len(vs)), 3.8), squeeze=False)
     for ax, v in zip(axes[0], vs, strict=True):
         a, b = v[0], v[1]
@@ -173,14 +176,12 @@ def fig_reaching(run: Run, task: str, path: Path) -> Path | None:
         _setup_view(ax, v)
     axes[0, 0].legend(fontsize=7, loc="best")
     fig.suptitle(
-        f"{run.label}, {task}: reaching trials, epoch {epoch}\nmean final error {z['final_error'].mean():.2f}, "
-        f"success {'–' if rate is None else f'{rate:.0%}'} (green: within {_tol(run, task):g}, red: state lost)",
+        f"{run.label}, {task}: reaching trials, epoch {epoch}\nmean final error {z['final_error'].mean():.2f} {unit}, "
+        f"success {'–' if rate is None else f'{rate:.0%}'} (green: within {_tol(run, task):g} {unit}, red: state lost)",
         fontsize=9,
     )
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def _tol(run: Run, task: str) -> float:
@@ -189,10 +190,16 @@ def _tol(run: Run, task: str) -> float:
     return float(given) if given is not None else default_tolerance(t["state"]["kind"])
 
 
-def fig_confidence_activeness(runs: Sequence[Run], path: Path) -> Path:
-    """Fig. 9: rows = tasks, columns = runs; global control confidence and activeness rate per exploration step."""
+def confidence_activeness_figure(runs: Sequence[Run]) -> Figure:
+    """Fig. 9: rows = tasks, columns = runs; global control confidence and activeness rate per exploration step.
+
+    One legend for every panel, below them, where it hides no curve.
+    """
     tasks = list(dict.fromkeys(t for r in runs for t in r.tasks))
-    fig, axes = plt.subplots(len(tasks), len(runs), figsize=(4.2 * len(runs), 2.6 * len(tasks)), squeeze=False)
+    fig, axes = plt.subplots(
+        len(tasks), len(runs), figsize=(4.2 * len(runs), 2.6 * len(tasks) + 0.5), squeeze=False, layout="constrained"
+    )
+    legend: dict[str, Artist] = {}
     for j, run in enumerate(runs):
         for i, task in enumerate(tasks):
             ax = axes[i, j]
@@ -222,37 +229,47 @@ def fig_confidence_activeness(runs: Sequence[Run], path: Path) -> Path:
             ax.set_title(f"{task}, {run.label}", fontsize=9)
             ax.set_xlabel(f"exploration steps of {task}", fontsize=8)
             ax.tick_params(labelsize=7)
-            if i == 0 and j == 0:
-                ax.legend(fontsize=6, loc="upper left")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+            handles, labels = ax.get_legend_handles_labels()
+            legend.update(zip(labels, handles, strict=True))
+    if legend:
+        where = {"loc": "outside lower center", "ncols": min(len(legend), 3)}
+        fig.legend(legend.values(), legend.keys(), **where, fontsize=7, markerscale=4)
+    return fig
 
 
-def fig_heldout(runs: Sequence[Run], task: str, path: Path) -> Path | None:
-    """Held-out metrics per epoch against the number of samples, one line per run."""
-    keys = [(k, t) for k, t in HELDOUT_CURVES if any(len(r.series(task, k)[0]) for r in runs if task in r.tasks)]
+def fig_confidence_activeness(runs: Sequence[Run], path: Path) -> Path:
+    return save(confidence_activeness_figure(runs), path)
+
+
+def heldout_figure(runs: Sequence[Run], task: str) -> Figure | None:
+    """Held-out metrics per epoch against the number of samples, one line per run; errors in the state's unit."""
+    have = [r for r in runs if task in r.tasks]
+    keys = [(k, t) for k, t in HELDOUT_CURVES if any(len(r.series(task, k)[0]) for r in have)]
     if not keys:
         return None
+    unit = state_unit(have[0].cfg["tasks"][task])
     fig, axes = plt.subplots(1, len(keys), figsize=(3.3 * len(keys), 3.0), squeeze=False)
     for ax, (key, title) in zip(axes[0], keys, strict=True):
-        for run in runs:
-            if task in run.tasks:
-                x, y = run.series(task, key)
-                ax.plot(x, y, "-o", ms=3, label=run.label)
+        for run in have:
+            x, y = run.series(task, key)
+            ax.plot(x, y, "-o", ms=3, label=run.label)
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("samples", fontsize=8)
         ax.tick_params(labelsize=7)
         if key in ("heldout_reach_error", "heldout_prediction_error"):
             ax.set_yscale("log")
+            ax.set_ylabel(f"mean error ({unit})", fontsize=8)
         else:
             ax.set_ylim(0, 1.02)
+            ax.set_ylabel("share of trials" if key == "heldout_reach_success" else "share of cells", fontsize=8)
     axes[0, 0].legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return fig
+
+
+def fig_heldout(runs: Sequence[Run], task: str, path: Path) -> Path | None:
+    fig = heldout_figure(runs, task)
+    return None if fig is None else save(fig, path)
 
 
 # --- report.md --------------------------------------------------------------------------------

@@ -9,11 +9,13 @@ from linear_head import make_envs
 
 from confsm.config import load_experiment
 from confsm.experiment import run_experiment
+from confsm.figures import map_axes, maps_figure
 from confsm.heldout import build_heldouts
 from confsm.metrics import make_evaluators
 from confsm.planar import make_planar_envs
-from confsm.report import Run, views, write_report
+from confsm.report import Run, confidence_activeness_figure, heldout_figure, views, write_report
 from confsm.report import main as report_main
+from confsm.run_folder import read_confidence
 
 ROOT = Path(__file__).resolve().parents[1]
 PLANAR = ROOT / "configs/experiments/planar_active.yaml"
@@ -111,3 +113,37 @@ def test_icub_like_report_draws_both_views_and_both_tasks(tmp_path):
         _png(run / name)
     fig9 = _png(run / "fig9_confidence_activeness.png")
     assert fig9.shape[0] > fig9.shape[1] * 0.8  # two rows (fixation, reaching) in one column
+
+
+def test_fig5_maps_have_the_state_box_in_pixels(planar_runs):
+    run = Run(planar_runs["active"])
+    fig = maps_figure([("active", run.cfg, "reach", read_confidence(run.path))])
+    axes = np.array(fig.axes[:-1]).reshape(-1, 2)  # epochs x (prediction, control); the last axes is the colour bar
+    for ax in axes.flat:
+        assert ax.get_xlim() == (0.0, 320.0) and ax.get_ylim() == (240.0, 0.0)  # image y down
+    corner = axes[-1, 0]
+    assert (corner.get_xlabel(), corner.get_ylabel()) == ("eye x (px)", f"epoch {run.metrics[-1]['epoch']}\neye y (px)")
+    fig.canvas.draw()
+    assert {t.get_text() for t in corner.get_xticklabels()} & {"0", "100", "200", "300"}
+    assert all(not t.get_visible() or not t.get_text() for t in axes[0, 0].get_xticklabels())  # inner rows share
+    joints = {"state": {"kind": "joints", "joints": ["a", "b"]}, "state_low": [-1, -2], "state_high": [1, 2]}
+    assert map_axes(joints) == ([-1, 1, -2, 2], "lower", "a (deg)", "b (deg)")  # angles up
+
+
+def test_heldout_panels_have_units(planar_runs):
+    fig = heldout_figure([Run(planar_runs["active"]), Run(planar_runs["passive"])], "reach")
+    labels = {ax.get_title(): ax.get_ylabel() for ax in fig.axes}
+    assert labels["held-out reaching error"] == labels["held-out prediction error"] == "mean error (px)"
+    assert labels["reaching success rate"] == "share of trials"
+    assert labels["coverage (reachable cells visited)"] == "share of cells"
+
+
+def test_fig9_legend_covers_no_panel(planar_runs):
+    fig = confidence_activeness_figure([Run(planar_runs["active"]), Run(planar_runs["passive"])])
+    fig.canvas.draw()
+    (legend,) = fig.legends
+    assert all(ax.get_legend() is None for ax in fig.axes)
+    box = legend.get_window_extent()
+    assert len(legend.get_texts()) >= 3
+    for ax in fig.axes:
+        assert not box.overlaps(ax.get_window_extent()), ax.get_title()
