@@ -154,7 +154,9 @@ class ExplorationConfig:
 
     mode: Literal["active", "passive", "motor_babbling", "goal_babbling"] = "active"
     goal: Goal = "most_confident_neighbour"
-    goal_state: list[float] | None = None
+    # `center` (a marker state): the principal points of the state's cameras, from the robot config
+    # (`load_experiment` puts the numbers in).
+    goal_state: list[float] | Literal["center"] | None = None
     score_only_u_space: bool = False
     skip_clipped: bool = False
     give_up_after_clipped: int = 0
@@ -234,8 +236,10 @@ class TaskConfig:
     part: str
     joints: list[str]
     state: StateConfig
-    state_low: list[float]  # normalisation and confidence-grid range, one value per state dimension
-    state_high: list[float]
+    # Normalisation and confidence-grid range, one value per state dimension. Left out for a marker state:
+    # each camera's image box, [0, 0] to [width, height], from the robot config (`load_experiment`).
+    state_low: list[float] | None = None
+    state_high: list[float] | None = None
     interval: float | None = None  # robot seconds between commands; None = the experiment's dt
     steps_per_epoch: int | None = None  # None = the experiment's K
     network: NetworkConfig = field(default_factory=NetworkConfig)
@@ -271,14 +275,20 @@ class TaskConfig:
         n = self.state_dim
         if not self.joints:
             raise ValueError("joints: at least one joint")
-        if len(self.state_low) != n or len(self.state_high) != n:
-            raise ValueError(f"state_low and state_high with {n} values (the state dimension)")
-        if any(lo >= hi for lo, hi in zip(self.state_low, self.state_high, strict=True)):
+        if (self.state_low is None or self.state_high is None) and self.state.kind != "marker":
+            raise ValueError("state_low and state_high for a joint-angle state (only a marker state has defaults)")
+        for box in (self.state_low, self.state_high):
+            if box is not None and len(box) != n:
+                raise ValueError(f"state_low and state_high with {n} values (the state dimension)")
+        both = self.state_low is not None and self.state_high is not None
+        if both and any(lo >= hi for lo, hi in zip(self.state_low, self.state_high, strict=True)):
             raise ValueError("state_low < state_high in every dimension")
         if len(self.confidence.grid) != n:
             raise ValueError(f"confidence.grid with {n} cell counts (the state dimension)")
         g = self.exploration.goal_state
-        if g is not None and len(g) != n:
+        if g == "center" and self.state.kind != "marker":
+            raise ValueError("exploration.goal_state: center for a marker state only")
+        if isinstance(g, list) and len(g) != n:
             raise ValueError(f"exploration.goal_state with {n} values (the state dimension)")
         if self.interval is not None and self.interval <= 0:
             raise ValueError("a positive interval")
@@ -461,4 +471,43 @@ class ExperimentConfig:
 
 
 def load_experiment(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> ExperimentConfig:
-    return _config.load(ExperimentConfig, path, overrides)
+    """The experiment, with the image geometry a marker state leaves out filled in from its cameras
+    (`state_low`/`state_high`: the image box; `goal_state: center`: the principal points)."""
+    cfg = _config.load(ExperimentConfig, path, overrides)
+    for name, task in cfg.tasks.items():
+        unset = task.state_low is None or task.state_high is None or task.exploration.goal_state == "center"
+        if not unset:
+            continue
+        cams = _image_geometry(cfg, Path(path), name)
+        boxes = [cams[c] for c in task.state.cameras]
+        if task.state_low is None:
+            task.state_low = [0.0 for _ in range(task.state_dim)]
+        if task.state_high is None:
+            task.state_high = [float(v) for w, h, _, _ in boxes for v in (w, h)]
+        if task.exploration.goal_state == "center":
+            task.exploration.goal_state = [float(v) for _, _, cx, cy in boxes for v in (cx, cy)]
+        try:
+            task.validate()
+        except ValueError as e:
+            raise _config.ConfigError(str(path), f"tasks.{name}", "state ranges from the cameras", str(e)) from None
+    return cfg
+
+
+def _image_geometry(cfg: ExperimentConfig, path: Path, task: str) -> dict[str, tuple[int, int, float, float]]:
+    """{camera: (width, height, cx, cy)} of the cameras a task's marker state may name: the robot config's
+    (with the experiment's `robot_overrides`), or the planar arm's one camera under any name."""
+    if cfg.environment == "planar":
+        p = cfg.planar
+        return dict.fromkeys(cfg.tasks[task].state.cameras, (p.width, p.height, (p.width - 1) / 2, (p.height - 1) / 2))
+    if cfg.environment not in ROBOT_ENVIRONMENTS:
+        raise _config.ConfigError(
+            str(path), f"tasks.{task}.state_low", f"values (environment {cfg.environment} has no robot cameras)", None
+        )
+    from drivers.robot import load_robot
+
+    robot = load_robot(path.parent / cfg.robot, list(cfg.robot_overrides))
+    missing = [c for c in cfg.tasks[task].state.cameras if c not in robot.cameras]
+    if missing:
+        expected = f"cameras of robot {robot.name} ({sorted(robot.cameras)})"
+        raise _config.ConfigError(str(path), f"tasks.{task}.state.cameras", expected, missing)
+    return {n: (c.width, c.height, *c.principal_point) for n, c in robot.cameras.items()}

@@ -7,17 +7,16 @@ cards' control period); physics runs at the model's own dt within that.
 
 from __future__ import annotations
 
-import importlib
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import mujoco
 import numpy as np
 
 from drivers.config import ConfigError, from_dict
 from drivers.robot import RobotConfig
-from sim_bridge.models import HIDDEN_FROM_EYES, MARKER
+from sim_bridge.models import HIDDEN_FROM_EYES, MARKER, find_model
 
 MS = 1e-3
 
@@ -35,10 +34,27 @@ class MarkerSpec:
 
 
 @dataclass
+class CameraMount:
+    """Where the simulator puts one of the robot config's cameras: on a mount point the model names (None:
+    the model's default), at `pos` (m, in the mount's frame) looking at `look_at` (m, world frame) where
+    the model places cameras freely (None: the model's defaults)."""
+
+    mount: str | None = None
+    pos: list[float] | None = None
+    look_at: list[float] | None = None
+
+    def validate(self) -> None:
+        if any(v is not None and len(v) != 3 for v in (self.pos, self.look_at)):
+            raise ValueError("pos and look_at as [x, y, z]")
+
+
+@dataclass
 class SimConfig:
     """The `sim` section of a robot config: what the simulator daemon needs beyond the hardware description."""
 
-    model: Literal["james", "icub"]  # module in sim_bridge.models
+    # The model, by name (`sim_bridge.models.find_model`): an entry point of `confsm.sim_models` (james,
+    # icub, pantilt), a registered name, or `package.module:build`.
+    model: str
     # Physics step, s. It divides 1 ms (several physics steps per card tick) or is a whole
     # number of ms (one physics step every few card ticks).
     timestep: float = 0.001
@@ -52,10 +68,13 @@ class SimConfig:
     rest: dict[str, float] = field(default_factory=dict)  # deg, model joints that no card drives
     # Render and publish a camera only while someone subscribes to it (Zenoh matching status).
     render_on_demand: bool = True
-    icub_model: str = "iCubGazeboV2_5"  # icub-models robot the iCub model is built from
+    cameras: dict[str, CameraMount] = field(default_factory=dict)  # per camera of the robot config
+    model_options: dict[str, Any] = field(default_factory=dict)  # the model's own, validated by the model
     cache_dir: str | None = None  # built-model cache; None: ~/.cache/confsm/models
 
     def validate(self) -> None:
+        if not self.model:
+            raise ValueError("a model name")
         if self.timestep <= 0:
             raise ValueError("positive timestep")
         if not (_ratio(MS, self.timestep) or _ratio(self.timestep, MS)):
@@ -132,7 +151,12 @@ class World:
         self.cfg = robot_cfg
         self.sim = sim_config(robot_cfg)
         _check_cameras(robot_cfg)
-        self.model = importlib.import_module(f"sim_bridge.models.{self.sim.model}").build(robot_cfg, self.sim)
+        for name in self.sim.cameras:
+            if name not in robot_cfg.cameras:
+                raise ConfigError(
+                    f"robot {robot_cfg.name}", f"sim.cameras.{name}", f"one of {sorted(robot_cfg.cameras)}", name
+                )
+        self.model = find_model(self.sim.model, f"robot {robot_cfg.name}")(robot_cfg, self.sim)
         self.model.opt.timestep = self.sim.timestep
         self.data = mujoco.MjData(self.model)
         self._substeps = _ratio(MS, self.sim.timestep)  # physics steps per ms, or 0

@@ -146,12 +146,59 @@ def test_physics_step_divides_or_is_a_multiple_of_1ms(timestep, physics_steps, m
         ("sim.rest.r_elbow=10", "sim.rest.r_elbow"),  # a joint its card drives
         ("sim.rest.no_such_joint=1", "sim.rest.no_such_joint"),
         ("cameras.eye.fx=300", "cameras.eye.fx"),
+        ("sim.cameras.eye.mount=chest", "sim.cameras.eye.mount"),
+        ("sim.cameras.eye.pos=[0.1,0.2]", "sim.cameras.eye"),
+        ("sim.cameras.nose.mount=head", "sim.cameras.nose"),
+        ("sim.model_options.robot=iCubGazeboV2_5", "sim.model_options"),  # james has none
     ],
 )
 def test_bad_sim_config_names_the_field(override, field, model_cache):
     with pytest.raises(ConfigError) as e:
         make_world("james", model_cache, override)
     assert e.value.field == field
+
+
+def test_an_unknown_model_is_named_with_the_known_ones(model_cache):
+    with pytest.raises(ConfigError) as e:
+        make_world("james", model_cache, "sim.model=pepper")
+    assert all(name in str(e.value) for name in ("james", "icub", "pantilt")), e.value
+
+
+@pytest.mark.parametrize(
+    ("override", "field"),
+    [
+        ("sim.cameras.left.mount=nose", "sim.cameras.left.mount"),
+        ("sim.cameras.left.pos=[0,0,0]", "sim.cameras.left.pos"),  # an eye camera sits in the eye
+        ("sim.model_options.robot=7", "sim.model_options.robot"),
+    ],
+)
+def test_bad_icub_mounts_and_options_name_the_field(override, field, model_cache):
+    with pytest.raises(ConfigError) as e:
+        make_world("icub", model_cache, override)
+    assert e.value.field == field
+
+
+def test_james_eye_pose_comes_from_the_robot_config(model_cache):
+    """`sim.cameras.eye.pos` and `.look_at` place the camera; looking 5 cm further right moves the hand left."""
+    with make_world("james", model_cache) as w:
+        x0, y0 = marker_xy(w.render("eye"))
+    pos, target = np.array([0.04, -0.07, 0.43]), np.array([0.33, -0.255, 0.015])
+    aim = [f"sim.cameras.eye.pos={pos.tolist()}", f"sim.cameras.eye.look_at={target.tolist()}"]
+    with make_world("james", model_cache, *aim) as w:
+        x1, y1 = marker_xy(w.render("eye"))
+        cam = w.data.camera("eye")
+        np.testing.assert_allclose(cam.xpos, pos, atol=1e-9)
+        forward = -cam.xmat.reshape(3, 3)[:, 2]  # a MuJoCo camera looks along its -z
+        np.testing.assert_allclose(forward, (target - pos) / np.linalg.norm(target - pos), atol=1e-6)
+    assert x1 < x0 - 10, ((x0, y0), (x1, y1))
+
+
+def test_a_camera_can_be_mounted_on_the_other_eye(model_cache):
+    """Camera names are the robot config's: a third camera `cyclops` in the left eye sees what `left` sees."""
+    one = ["cameras.cyclops={width: 320, height: 240, fx: 220.0, fy: 220.0}", "sim.cameras.cyclops.mount=l_eye"]
+    with make_world("icub", model_cache, *one) as w:
+        assert np.array_equal(w.render("cyclops"), w.render("left"))
+        assert not np.array_equal(w.render("cyclops"), w.render("right"))
 
 
 def test_icub_model_is_cached_per_build_inputs(tmp_path):

@@ -5,10 +5,12 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 [ -x .venv/bin/python ] || python3 -m venv .venv
-# Reinstall when a dependency is missing or an entry point (python-can interfaces) is not registered yet.
+# Reinstall when a dependency is missing or an entry point (python-can interfaces, simulator models) is not
+# registered yet.
 check='import confsm, torch, mujoco, zenoh, can, cv2, icub_models, hypothesis, scipy, numba, cryptography, matplotlib, mcap, rerun, distributed
 from importlib.metadata import entry_points
-assert {"zenoh", "faulty"} <= set(entry_points(group="can.interface").names)'
+assert {"zenoh", "faulty"} <= set(entry_points(group="can.interface").names)
+assert {"james", "icub", "pantilt"} <= set(entry_points(group="confsm.sim_models").names)'
 if ! .venv/bin/python -c "$check" 2>/dev/null; then
     .venv/bin/pip install --quiet --upgrade pip
     .venv/bin/pip install --quiet "torch==2.13.0"

@@ -42,6 +42,8 @@ sim:
   epoch: null  # robot time at start, s since 1970 (null: the wall time then)
   clock_period_ms: 10
   marker: {radius: 0.015, rgba: [0.1, 0.8, 0.1, 1.0]}
+  cameras: {left: {mount: l_eye}, right: {mount: r_eye}}  # the eye each camera sits in
+  model_options: {robot: iCubGazeboV2_5}  # the icub-models robot the model is built from
   # Joints no card drives: the left arm hangs a little away from the body; the right palm (and
   # its marker) turned toward the eyes.
   rest: {l_shoulder_roll: 15.0, l_elbow: 20.0, r_wrist_prosup: -50.0}

@@ -31,3 +31,6 @@ sim:
   epoch: null  # robot time at start, s since 1970 (null: the wall time then)
   clock_period_ms: 10
   marker: {radius: 0.015, rgba: [0.1, 0.8, 0.1, 1.0]}
+  # The eye camera, fixed in the head (torso frame, m): where it is and the point it looks at.
+  cameras:
+    eye: {mount: head, pos: [0.035, -0.06, 0.435], look_at: [0.33, -0.205, 0.015]}

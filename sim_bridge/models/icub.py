@@ -1,6 +1,6 @@
 """iCub upper body built at run time from the official URDF of the `icub-models` package, plus eyes.
 
-Recipe (`notes/mujoco-icub.md`): the URDF of `sim.icub_model` (default iCubGazeboV2_5) loses
+Recipe (`notes/mujoco-icub.md`): the URDF of `sim.model_options.robot` (default iCubGazeboV2_5) loses
 its legs and its frame-only leaf links, gets a `<mujoco><compiler .../>` element so MuJoCo's
 URDF importer finds the meshes, and is compiled once; the saved MJCF is then edited:
 - collision copies of the meshes dropped, no contacts, every body gravity compensated;
@@ -11,8 +11,9 @@ URDF importer finds the meshes, and is compiled once; the saved MJCF is then edi
   driven as on the real robot through `eyes_tilt` and two fixed tendons
   `eyes_version` = (l + r) / 2 and `eyes_vergence` = l - r (pan > 0 turns an eye to the
   robot's right, so vergence > 0 converges, tilt > 0 looks up);
-- cameras `left` and `right` in the eyes (looking forward, image up = head up) with the
-  configured intrinsics, the head shell in geom group `HIDDEN_FROM_EYES` (it has no eye holes);
+- the robot config's cameras in the eyes, looking forward (image up = head up) with the configured
+  intrinsics: `sim.cameras.<name>.mount` is `l_eye` or `r_eye` (cameras named `left` and `right`
+  default to those), the head shell in geom group `HIDDEN_FROM_EYES` (it has no eye holes);
 - a green marker sphere on the right palm (`r_hand_dh_frame`), a table and a wall, lights without shadows.
 
 Meshes are read from the installed package at build time and inlined, the large ones simplified
@@ -31,6 +32,8 @@ import os
 import struct
 import tempfile
 import xml.etree.ElementTree as ET
+from collections.abc import Iterable
+from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -39,13 +42,14 @@ import icub_models
 import mujoco
 import numpy as np
 
-from sim_bridge.models import HIDDEN_FROM_EYES, MARKER, fovy_deg
+from sim_bridge.models import HIDDEN_FROM_EYES, MARKER, camera_mount, check_mount, fovy_deg, model_options
 
 if TYPE_CHECKING:
     from drivers.robot import RobotConfig
     from sim_bridge.world import SimConfig
 
-CAMERAS = {"left": "l_eye", "right": "r_eye"}
+DEFAULT_MOUNTS = {"left": "l_eye", "right": "r_eye"}  # camera name -> eye, where sim.cameras says nothing
+MOUNTS = ["l_eye", "r_eye"]
 EYE_CENTRE = np.array([-0.0108 - 0.056, 0.0, 0.347])  # root frame, zero pose: 56 mm in front of the neck yaw axis
 EYE_BASELINE = 0.068
 EYE_RANGES = {"eyes_tilt": (-35.0, 15.0), "l_eye_pan": (-50.0, 50.0), "r_eye_pan": (-50.0, 50.0)}
@@ -58,13 +62,31 @@ MESH_SIMPLIFY_ABOVE, MESH_CELL = 3000, 0.005
 MARKER_OFFSET = (0.0, 0.0, 0.012)  # in r_hand_dh_frame: on the palm (its normal is +z)
 
 
+@dataclass
+class Options:
+    """`sim.model_options` of the iCub."""
+
+    robot: str = "iCubGazeboV2_5"  # the icub-models robot the model is built from
+
+
+def _mounts(robot_cfg: RobotConfig, sim: SimConfig) -> dict[str, str]:
+    """{camera: the eye it sits in}."""
+    out = {}
+    for name in robot_cfg.cameras:
+        mount = camera_mount(robot_cfg, sim, name, DEFAULT_MOUNTS.get(name))
+        check_mount(robot_cfg, name, mount, MOUNTS, placed=False)
+        out[name] = mount.mount
+    return out
+
+
 def _cache_key(robot_cfg: RobotConfig, sim: SimConfig) -> str:
     inputs = {
         "icub_models": metadata.version("icub-models"),
         "mujoco": mujoco.__version__,
         "builder": hashlib.sha256(Path(__file__).read_bytes()).hexdigest(),
-        "model": sim.icub_model,
+        "model": model_options(Options, robot_cfg, sim.model_options).robot,
         "cameras": {n: (c.width, c.height, c.fy) for n, c in sorted(robot_cfg.cameras.items())},
+        "mounts": _mounts(robot_cfg, sim),
         "marker": (sim.marker.radius, tuple(sim.marker.rgba)),
     }
     return hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:16]
@@ -130,16 +152,14 @@ def _upper_body_urdf(name: str) -> tuple[str, Path]:
     return ET.tostring(robot, encoding="unicode"), meshdir
 
 
-def _fmt(v) -> str:
+def _fmt(v: Iterable[float]) -> str:
     return " ".join(f"{float(x):.6g}" for x in v)
 
 
 def mjcf(robot_cfg: RobotConfig, sim: SimConfig) -> str:
     """The edited MJCF text (self-contained: meshes inline)."""
-    for name in robot_cfg.cameras:
-        if name not in CAMERAS:
-            raise ValueError(f"iCub cameras are {sorted(CAMERAS)}, not {name!r}")
-    urdf, meshdir = _upper_body_urdf(sim.icub_model)
+    mounts = _mounts(robot_cfg, sim)
+    urdf, meshdir = _upper_body_urdf(model_options(Options, robot_cfg, sim.model_options).robot)
     imported = mujoco.MjModel.from_xml_string(urdf)
     with tempfile.TemporaryDirectory() as tmp:
         mujoco.mj_saveLastXML(str(Path(tmp) / "icub.xml"), imported)
@@ -170,7 +190,7 @@ def mjcf(robot_cfg: RobotConfig, sim: SimConfig) -> str:
                   rgba="0.55 0.5 0.45 1", contype="0", conaffinity="0")  # fmt: skip
     ET.SubElement(world, "geom", name="wall", type="box", pos="-1.6 0 0.4", size="0.02 2 1.2",
                   rgba="0.5 0.5 0.55 1", contype="0", conaffinity="0")  # fmt: skip
-    _add_eyes(bodies["head"], head_pos, head_rot, robot_cfg)
+    _add_eyes(bodies["head"], head_pos, head_rot, robot_cfg, mounts)
     r, g, b, a = sim.marker.rgba
     ET.SubElement(bodies["r_hand_dh_frame"], "geom", name=MARKER, type="sphere", pos=_fmt(MARKER_OFFSET),
                   size=f"{sim.marker.radius}", rgba=f"{r} {g} {b} {a}", contype="0", conaffinity="0",
@@ -240,7 +260,9 @@ def _options(root: ET.Element, robot_cfg: RobotConfig) -> None:
     ET.SubElement(visual, "quality", shadowsize="0", offsamples="0")  # llvmpipe: no shadows, no MSAA
 
 
-def _add_eyes(head: ET.Element, head_pos: np.ndarray, head_rot: np.ndarray, robot_cfg: RobotConfig) -> None:
+def _add_eyes(
+    head: ET.Element, head_pos: np.ndarray, head_rot: np.ndarray, robot_cfg: RobotConfig, mounts: dict[str, str]
+) -> None:
     """Eyes in the head body; their frames are aligned with the root frame at the zero pose."""
     local = head_rot.T @ (EYE_CENTRE - head_pos)
     quat = np.empty(4)
@@ -260,8 +282,7 @@ def _add_eyes(head: ET.Element, head_pos: np.ndarray, head_rot: np.ndarray, robo
                       armature=str(EYE_ARMATURE), damping="0.01")  # fmt: skip
         ET.SubElement(eye, "geom", type="sphere", size="0.012", mass="0.01", rgba="0.95 0.95 0.95 1",
                       group=str(HIDDEN_FROM_EYES), contype="0", conaffinity="0")  # fmt: skip
-        cam_name = next((c for c, e in CAMERAS.items() if e == f"{side}_eye"), None)
-        if cam_name in robot_cfg.cameras:
+        for cam_name in [c for c, e in mounts.items() if e == f"{side}_eye"]:
             cam = robot_cfg.cameras[cam_name]
             # Image right = robot right (+y), image up = +z, so the camera looks along -x.
             ET.SubElement(eye, "camera", name=cam_name, pos="0 0 0", xyaxes="0 1 0 0 0 1",

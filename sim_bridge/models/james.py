@@ -9,9 +9,10 @@ conventions:
 - `r_shoulder_roll` > 0 abducts it (out to the right);
 - `r_shoulder_yaw` > 0 rotates the upper arm inward (the flexed forearm swings toward the body);
 - `r_elbow` > 0 flexes the forearm forward.
-The wrist is rigid. One fixed eye camera sits in the head, looking down at the hand's
-workspace; a green sphere on the hand is the visual marker, seen against a plain black
-background (no table or wall: on a CPU renderer every covered pixel costs, and the paper-sized
+The wrist is rigid. Each camera of the robot config is fixed in the head (mount `head`), by default
+at `EYE` looking down at `GAZE`, the hand's workspace (`sim.cameras.<name>.pos`, torso frame, and
+`.look_at` move it); no `sim.model_options`. A green sphere on the hand is the visual marker, seen
+against a plain black background (no table or wall: on a CPU renderer every covered pixel costs, and the paper-sized
 run renders thousands of frames). No contacts, gravity compensated bodies, position actuators
 (kp 30 N m/rad, kv 2 N m s/rad), no shadows, no anti-aliasing, coarse tessellation.
 
@@ -25,7 +26,8 @@ from typing import TYPE_CHECKING
 import mujoco
 import numpy as np
 
-from sim_bridge.models import HIDDEN_FROM_EYES, MARKER, fovy_deg
+from drivers.config import ConfigError
+from sim_bridge.models import HIDDEN_FROM_EYES, MARKER, camera_mount, check_mount, fovy_deg
 
 if TYPE_CHECKING:
     from drivers.robot import RobotConfig
@@ -46,7 +48,7 @@ JOINT_RANGES = {  # the iCub's, degrees
     "r_shoulder_yaw": (-37.0, 80.0),
     "r_elbow": (15.0, 106.0),
 }
-CAMERA = "eye"
+MOUNTS = ["head"]  # camera mount points
 
 
 def _xyaxes(pos: np.ndarray, target: np.ndarray) -> str:
@@ -60,7 +62,21 @@ def _xyaxes(pos: np.ndarray, target: np.ndarray) -> str:
 
 def mjcf(robot_cfg: RobotConfig, sim: SimConfig) -> str:
     """The model's MJCF text."""
-    cam = robot_cfg.cameras[CAMERA]
+    if sim.model_options:
+        raise ConfigError(f"robot {robot_cfg.name}", "sim.model_options", "no options for james", sim.model_options)
+    cameras = []
+    for name, cam in robot_cfg.cameras.items():
+        mount = camera_mount(robot_cfg, sim, name, "head")
+        check_mount(robot_cfg, name, mount, MOUNTS, placed=True)
+        pos = EYE if mount.pos is None else np.asarray(mount.pos, float)
+        gaze = GAZE if mount.look_at is None else np.asarray(mount.look_at, float)
+        cameras.append(
+            f'<camera name="{name}" pos="{pos[0]} {pos[1]} {pos[2]}" xyaxes="{_xyaxes(pos, gaze)}"\n'
+            f'              fovy="{fovy_deg(cam.fy, cam.height):.6f}"/>'
+        )
+    camera_xml = "\n      ".join(cameras)
+    width = max([640, *(c.width for c in robot_cfg.cameras.values())])
+    height = max([480, *(c.height for c in robot_cfg.cameras.values())])
     r, g, b, a = sim.marker.rgba
     sx, sy, sz = SHOULDER
     joints = {
@@ -75,7 +91,7 @@ def mjcf(robot_cfg: RobotConfig, sim: SimConfig) -> str:
     <flag contact="disable"/>
   </option>
   <visual>
-    <global offwidth="{max(cam.width, 640)}" offheight="{max(cam.height, 480)}"/>
+    <global offwidth="{width}" offheight="{height}"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.4 0.4 0.4" specular="0 0 0"/>
     <quality shadowsize="0" offsamples="0" numslices="12" numstacks="6" numquads="1"/>
   </visual>
@@ -90,8 +106,7 @@ def mjcf(robot_cfg: RobotConfig, sim: SimConfig) -> str:
       <geom name="neck" type="capsule" fromto="0 0 0.26 0 0 0.33" size="0.025"/>
       <geom name="head" type="sphere" pos="0 -0.02 0.41" size="0.075" group="{HIDDEN_FROM_EYES}"
             rgba="0.85 0.85 0.85 1"/>
-      <camera name="{CAMERA}" pos="{EYE[0]} {EYE[1]} {EYE[2]}" xyaxes="{_xyaxes(EYE, GAZE)}"
-              fovy="{fovy_deg(cam.fy, cam.height):.6f}"/>
+      {camera_xml}
     </body>
     <body name="r_shoulder_1" pos="{sx} {sy} {sz}" gravcomp="1">
       {joints["r_shoulder_pitch"]}
