@@ -36,6 +36,9 @@ from confsm.compose import (
     robot_dict,
     start_robot_side,
 )
+from confsm.robot_watch import EXIT_ROBOT_LOST, RobotLost
+from confsm.run_folder import RunFolderError
+from drivers.can.bus import BusOpenError
 from drivers.config import ConfigError
 from drivers.robot import RobotConfig, load_robot
 
@@ -136,13 +139,13 @@ def default_out(name: str) -> Path:
 
 
 def same_config(path: Path, cfg: ExperimentConfig) -> bool:
-    """Whether the run folder's config.yaml is `cfg` but for `epochs` (what a resume may change)."""
+    """Whether the run folder's config.yaml is `cfg` but for what a resume may change (`epochs`, ...)."""
     import yaml
 
+    from confsm.experiment import same_run
     from drivers import config as _config
 
-    saved, mine = yaml.safe_load(path.read_text()), _config.to_dict(cfg)
-    return {k: v for k, v in saved.items() if k != "epochs"} == {k: v for k, v in mine.items() if k != "epochs"}
+    return same_run(yaml.safe_load(path.read_text())) == same_run(_config.to_dict(cfg))
 
 
 def run_learner(args: argparse.Namespace, embedded: bool) -> int:
@@ -167,21 +170,36 @@ def run_learner(args: argparse.Namespace, embedded: bool) -> int:
         (out / ROBOT_FILE).write_text(yaml.safe_dump(robot_dict(robot), sort_keys=False))
     heldouts = find_heldouts(exp, exp_path)
     say = (lambda m: print(m, file=sys.stderr, flush=True)) if not getattr(args, "quiet", False) else None
-    with contextlib.ExitStack() as stack:
-        envs, threads = open_environments(exp, exp_path, robot_over, embedded, stack)
-        where = f"robot {robot.name} connected" if robot is not None else f"{exp.environment} environment up"
-        print(f"confsm: {where}, task(s) {', '.join(envs)}", file=sys.stderr, flush=True)
-        evaluators = make_evaluators(exp, heldouts, envs, out, progress=say)
-        if args.record:
-            _start_record(args.record, robot, stack, out / STORE)
-        if args.view:
-            from confsm.view import RunView, close_stream, confidence_grids, open_stream
+    resume = args.resume
+    while True:
+        try:
+            with contextlib.ExitStack() as stack:
+                envs, threads = open_environments(exp, exp_path, robot_over, embedded, stack)
+                where = f"robot {robot.name} connected" if robot is not None else f"{exp.environment} environment up"
+                print(f"confsm: {where}, task(s) {', '.join(envs)}", file=sys.stderr, flush=True)
+                evaluators = make_evaluators(exp, heldouts, envs, out, progress=say)
+                if args.record:
+                    _start_record(args.record, robot, stack, out / STORE)
+                if args.view:
+                    from confsm.view import RunView, close_stream, confidence_grids, open_stream
 
-            rec = open_stream(f"confsm-{exp.name}", args.view_save)
-            stack.callback(close_stream, rec)
-            view = RunView(rec, out / STORE, confidence_grids(exp)).start()
-            stack.callback(view.close)
-        run_experiment(kept, envs, out, resume=args.resume, evaluators=evaluators, threads=threads)
+                    rec = open_stream(f"confsm-{exp.name}", args.view_save)
+                    stack.callback(close_stream, rec)
+                    view = RunView(rec, out / STORE, confidence_grids(exp)).start()
+                    stack.callback(view.close)
+                watch = getattr(envs, "watch", None)
+                run_experiment(kept, envs, out, resume=resume, evaluators=evaluators, threads=threads, robot=watch)
+            break
+        except RobotLost as e:
+            if not e.said:
+                print(e, file=sys.stderr, flush=True)
+            if exp.on_robot_lost == "exit" or not e.said:
+                return EXIT_ROBOT_LOST
+            resume = (out / STORE).exists()  # every step taken is in the store: go on from it
+    from confsm.metrics import summary_lines
+
+    for line in summary_lines(exp, out):
+        print(line, flush=True)
     print(f"confsm: run folder {out}", flush=True)
     return 0
 
@@ -396,6 +414,9 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except ConfigError as e:
         print(f"confsm: config error: {e}", file=sys.stderr)
+        return 2
+    except (RunFolderError, BusOpenError) as e:
+        print(f"confsm: {e}", file=sys.stderr)
         return 2
 
 

@@ -17,6 +17,7 @@ from typing import Any
 
 from confsm.config import BUILTIN_ENVIRONMENTS, ExperimentConfig, environment_entry_points, load_experiment
 from confsm.env import Environment, FreeThreads, TaskThreads
+from confsm.robot_watch import RobotWatch
 from drivers.clock import Clock
 from drivers.config import ConfigError
 from drivers.robot import RobotConfig, load_object, load_robot
@@ -136,8 +137,8 @@ def open_environments(
 
 
 def resolve_robot(exp: ExperimentConfig, exp_path: Path, robot_over: list[str], embedded: bool) -> RobotConfig | None:
-    """The robot config a run uses, every override applied (the experiment's, then `--set robot.*`);
-    None for the planar arm."""
+    """The robot config a run uses, every override applied (the experiment's, then `--set robot.*`), its
+    tasks checked against it (`check_tasks`); None for the planar arm."""
     if exp.environment == "planar":
         return None
     overrides = [*exp.robot_overrides, *robot_over]
@@ -145,7 +146,35 @@ def resolve_robot(exp: ExperimentConfig, exp_path: Path, robot_over: list[str], 
     if embedded and robot.sim and "sync" not in robot.sim:
         # Embedded runs default to lockstep with the simulator: the same seed gives the same run.
         robot = load_robot(exp_path.parent / exp.robot, [*overrides, "sim.sync=lockstep"])
+    check_tasks(exp, exp_path, robot)
     return robot
+
+
+def check_tasks(exp: ExperimentConfig, exp_path: Path, robot: RobotConfig) -> None:
+    """Every part, joint and camera a task names is the robot's: a ConfigError naming the experiment file
+    and the field, before anything starts (no daemon up, no board switched to position mode)."""
+    parts = robot.can.parts
+    where = f"{exp_path.parent / exp.robot}"
+
+    def joints_of(field: str, part: str | None, joints: list[str]) -> None:
+        if part not in parts:
+            raise ConfigError(
+                str(exp_path), field.rsplit(".", 1)[0] + ".part", f"a part of {where} {sorted(parts)}", part
+            )
+        known = [j.name for j in parts[part].joints]
+        for i, j in enumerate(joints):
+            if j not in known:
+                raise ConfigError(str(exp_path), f"{field}[{i}]", f"a joint of part {part} in {where} {known}", j)
+
+    for name, task in exp.tasks.items():
+        joints_of(f"tasks.{name}.joints", task.part, task.joints)
+        st = task.state
+        if st.kind == "joints":
+            joints_of(f"tasks.{name}.state.joints", st.part, st.joints)
+        for i, cam in enumerate(st.cameras if st.kind == "marker" else []):
+            if cam not in robot.cameras:
+                field = f"tasks.{name}.state.cameras[{i}]"
+                raise ConfigError(str(exp_path), field, f"a camera of {where} {sorted(robot.cameras)}", cam)
 
 
 def load_environment_factory(name: str, exp_path: Path | str = "") -> Any:
@@ -179,18 +208,35 @@ def open_robot(
     from drivers.robot_client import ClientTimeouts, RobotClient
 
     # Embedded, both sides share one in-process session that opens no socket (so parallel runs never collide).
-    session = open_session(
-        dataclasses.replace(robot.zenoh, listen=[], connect=[]) if embedded else learner_zenoh(robot.zenoh)
-    )
+    zenoh_cfg = dataclasses.replace(robot.zenoh, listen=[], connect=[]) if embedded else learner_zenoh(robot.zenoh)
+    session = open_session(zenoh_cfg)
     stack.callback(session.close)
+    # The robot side's token, watched from before it is up: a learner without a robot says so within
+    # seconds, and one whose robot vanishes says so at once (`confsm.robot_watch`).
+    then = {
+        "exit": "exiting (on_robot_lost: exit); `--resume` continues the run",
+        "wait": "waiting for it to return (on_robot_lost: wait)",
+    }[exp.on_robot_lost]
+    watch = RobotWatch(session, robot.name, then, where=", ".join(zenoh_cfg.connect))
+    stack.callback(watch.close)
     if embedded:
         driver = start_robot_side(robot, session=session)
         stack.callback(driver.stop)
-    client = RobotClient(robot, session=session, timeouts=ClientTimeouts())
+    timeouts = ClientTimeouts()
+    watch.find(None if exp.on_robot_lost == "wait" else timeouts.connect)
+    client = RobotClient(robot, session=session, timeouts=timeouts)
     stack.callback(client.close)
     client.connect()
     parts = HalRobot.parts(exp)
     client.configure(parts)
     client.activate(parts)
     hal = HalRobot(client)
-    return {name: hal.environment(exp, name) for name in exp.tasks}, client.clock
+    return RobotEnvironments({name: hal.environment(exp, name) for name in exp.tasks}, watch), client.clock
+
+
+class RobotEnvironments(dict):
+    """{task: Environment} on one robot, with the `RobotWatch` on its side (`watch`)."""
+
+    def __init__(self, envs: dict[str, Environment], watch: RobotWatch):
+        super().__init__(envs)
+        self.watch = watch

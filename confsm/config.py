@@ -403,6 +403,10 @@ class ExperimentConfig:
     steps_per_epoch: int = 30  # K (Table III)
     iterations: int = 10000  # L (Table III)
     dt: float = 1.0  # seconds between commands (Table III)
+    # When the robot side's liveliness token vanishes (`confsm.robot_watch`): `exit` stops the run (exit
+    # status 3, `--resume` continues it), `wait` waits for a robot side to come back and resumes then.
+    # Also how long a learner started without a robot waits: `ClientTimeouts.connect`, or for ever.
+    on_robot_lost: Literal["wait", "exit"] = "exit"
 
     def validate(self) -> None:
         if not self.tasks:

@@ -49,7 +49,8 @@ from confsm.config import ExperimentConfig
 from confsm.env import Environment, FreeThreads, TaskThreads
 from confsm.learner import TaskLearner
 from confsm.progress import Progress
-from confsm.run_folder import CHECKPOINTS, CONFIDENCE, CONFIG, LOCK, METRICS, STORE
+from confsm.robot_watch import RobotWatch
+from confsm.run_folder import CHECKPOINTS, CONFIDENCE, CONFIG, LOCK, METRICS, STORE, RunFolderError
 from confsm.store import (
     SampleStore,
     atomic_write_bytes,
@@ -76,6 +77,14 @@ def _plain(v: Any) -> Any:
     return v
 
 
+RESUMABLE = ("epochs", "on_robot_lost")  # what a resume may change in a run's config
+
+
+def same_run(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """A run's config as plain data, less what a resume may change (`RESUMABLE`)."""
+    return {k: v for k, v in cfg.items() if k not in RESUMABLE}
+
+
 def make_learners(cfg: ExperimentConfig) -> dict[str, TaskLearner]:
     """One learner per task, seeded from the experiment seed and the task's position."""
     seeds = np.random.SeedSequence(cfg.seed).spawn(len(cfg.tasks))
@@ -91,6 +100,7 @@ class _Run:
         progress: bool,
         evaluators: Iterable[Evaluator],
         threads: TaskThreads,
+        robot: RobotWatch | None = None,
     ):
         missing = set(cfg.tasks) - set(envs)
         if missing:
@@ -102,7 +112,7 @@ class _Run:
                     f"task {name}: environment has state {env.state_dim}-D and motor {env.motor_dim}-D, "
                     f"the config {t.state_dim}-D and {t.motor_dim}-D"
                 )
-        self.cfg, self.envs, self.out, self.threads = cfg, envs, Path(out_dir), threads
+        self.cfg, self.envs, self.out, self.threads, self.robot = cfg, envs, Path(out_dir), threads, robot
         self.progress = Progress(progress)
         self.evaluators = list(evaluators)
         self.learners = make_learners(cfg)
@@ -135,15 +145,16 @@ class _Run:
         mine = _config.to_dict(self.cfg)
         if ckpt is not None and cfg_file.exists():
             saved = yaml.safe_load(cfg_file.read_text())
-            if {k: v for k, v in saved.items() if k != "epochs"} != {k: v for k, v in mine.items() if k != "epochs"}:
-                raise ValueError(f"{cfg_file} differs from this config (only 'epochs' may change on resume)")
-        atomic_write_bytes(cfg_file, yaml.safe_dump(mine, sort_keys=False).encode())
+            if same_run(saved) != same_run(mine):
+                raise ValueError(f"{cfg_file} differs from this config (only {RESUMABLE} may change on resume)")
+        # Nothing is written before the checkpoint and the store are known to be this run's.
+        state = load_checkpoint(ckpt) if ckpt is not None else None
         self.store = SampleStore(self.out / STORE)
-        if ckpt is None:
+        if state is None:
+            atomic_write_bytes(cfg_file, yaml.safe_dump(mine, sort_keys=False).encode())
             self.store.delete_after(-1)  # a run killed before its first checkpoint took no steps
             return 0, {n: 0 for n in self.learners}
-        state = load_checkpoint(ckpt)
-        done_epoch = int(state["epoch"])
+        done_epoch = self._check_checkpoint(ckpt, state)
         torch.set_rng_state(state["torch_rng"])
         self.metrics = list(state["history"]["metrics"])
         self.snapshots = {n: {k: list(v) for k, v in snap.items()} for n, snap in state["history"]["snapshots"].items()}
@@ -158,17 +169,37 @@ class _Run:
                     learner.apply(rec)  # replay: confidence, coverage, give-up counts, epoch counters
             kept = self.store.count(name) - learner.epoch_stats["steps"]
             if kept != state["tasks"][name]["total_steps"]:
-                raise RuntimeError(
+                raise RunFolderError(
                     f"{self.out / STORE}: task {name} has {kept} steps up to epoch {done_epoch}, "
                     f"its checkpoint counted {state['tasks'][name]['total_steps']}"
                 )
             started[name] = learner.epoch_stats["steps"]
+        atomic_write_bytes(cfg_file, yaml.safe_dump(mine, sort_keys=False).encode())
         self._write_metrics()
         self.progress.line(
             f"resumed {self.out} after epoch {done_epoch}: "
             + ", ".join(f"{n} {k} steps of epoch {done_epoch + 1} replayed" for n, k in started.items())
         )
+        stored = self.store.robots()
+        if self.robot is not None and stored and stored[-1] != self.robot.instance:
+            self.progress.line(
+                f"resumed onto a new instance of robot {self.robot.robot}: {self.robot.instance} "
+                f"(the stored samples came from {', '.join(str(r) for r in stored)})"
+            )
         return done_epoch + 1, started
+
+    def _check_checkpoint(self, path: Path, state: dict) -> int:
+        """The checkpoint's epoch, once it is the one its file name says and was saved with the samples
+        the store holds up to it (a checkpoint without a digest predates them: its epoch alone is checked)."""
+        epoch = int(path.stem.rsplit("_", 1)[1])
+        if int(state["epoch"]) != epoch:
+            raise RunFolderError(f"{path}: holds epoch {state['epoch']}, its name says epoch {epoch}")
+        digest = state.get("store_digest")
+        if digest is not None and digest != self.store.digest(epoch):
+            raise RunFolderError(
+                f"{path}: saved with other samples than {self.out / STORE} holds up to epoch {epoch} (store digest)"
+            )
+        return epoch
 
     # --- one epoch ---------------------------------------------------------------------------
     def learning(self, epoch: int) -> list[str]:
@@ -212,6 +243,9 @@ class _Run:
                 choice = learner.choose(s)
                 tr = env.step(choice.u)
                 rec = learner.make_record(tr, choice, epoch, step)
+                if self.robot is not None:
+                    self.robot.check()  # a step of a robot that vanished is not stored
+                    rec.robot = self.robot.instance
                 learner.apply(rec)
                 self.store.add(rec)
                 s = seen(tr.s_next)
@@ -312,6 +346,7 @@ class _Run:
                 "tasks": {n: lr.state_dict() for n, lr in self.learners.items()},
                 "torch_rng": torch.get_rng_state(),
                 "history": {"metrics": self.metrics, "snapshots": self.snapshots},
+                "store_digest": self.store.digest(epoch),
             },
         )
         self._write_metrics()
@@ -358,6 +393,7 @@ def run_experiment(
     progress: bool = True,
     evaluators: Iterable[Evaluator] = (),
     threads: TaskThreads | None = None,
+    robot: RobotWatch | None = None,
 ) -> list[dict]:
     """Run (or resume) the experiment; returns the per-epoch metrics (as in metrics.jsonl).
 
@@ -368,11 +404,12 @@ def run_experiment(
     it was afterwards. An evaluator with a `bind(learners)` method is first given every task's
     learner. `threads` coordinates the tasks' threads with the robot (a lockstep robot's clock runs
     them one at a time; default: no coordination). While Phi and Psi train off line, a lockstep world
-    stands still by itself (the learner is busy); a real robot simply holds its pose.
+    stands still by itself (the learner is busy); a real robot simply holds its pose. `robot` watches
+    the robot side: each stored step names its instance, and once it is gone the run raises RobotLost.
     """
     from confsm.figures import write_run_figures  # matplotlib only when a run is written
 
-    run = _Run(cfg, envs, out_dir, progress, evaluators, threads or FreeThreads())
+    run = _Run(cfg, envs, out_dir, progress, evaluators, threads or FreeThreads(), robot)
     torch_threads = torch.get_num_threads()
     torch.set_num_threads(1)  # small matrices: threading costs more than it gives
     try:
@@ -396,6 +433,10 @@ def run_experiment(
             run.report(line)
         write_run_figures(run.out)
         return run.metrics
+    except Exception:
+        if robot is not None:
+            robot.check()  # what failed after the robot vanished (a wait timing out): the robot is gone
+        raise
     finally:
         torch.set_num_threads(torch_threads)
         if run.store is not None:

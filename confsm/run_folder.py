@@ -18,6 +18,11 @@ from typing import Any
 import numpy as np
 import yaml
 
+
+class RunFolderError(ValueError):
+    """A run folder's file that cannot be used (damaged, or not of this run): one line naming the file."""
+
+
 STORE = "samples.sqlite"
 CHECKPOINTS = "checkpoints"
 METRICS = "metrics.jsonl"

@@ -6,13 +6,20 @@ cut on a real robot. It costs about 0.3 ms per commit here, against one step per
 Vectors are stored as JSON text (NULL when the marker was not visible) so the database is
 readable with the `sqlite3` shell. One connection is shared by the task threads behind a lock.
 
+Each row names the robot instance that produced it (`robot`: the Zenoh id in the robot side's
+liveliness token, `drivers.liveliness`); a store written before that column existed gets it on open
+(NULL for its rows).
+
 Checkpoints are `torch.save` files written to a temporary name, fsynced and renamed
 (`os.replace`), loaded with `torch.load(weights_only=True)`: they hold only tensors and plain
-Python values (RNG states as dicts of ints).
+Python values (RNG states as dicts of ints). A checkpoint names its epoch and the store's digest at
+that epoch (`SampleStore.digest`), so a checkpoint of another epoch or run is refused on resume.
+A damaged store or checkpoint is a `RunFolderError` naming the file.
 """
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
@@ -24,6 +31,8 @@ from typing import Any
 
 import numpy as np
 import torch
+
+from confsm.run_folder import RunFolderError
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS samples (
@@ -42,6 +51,7 @@ CREATE TABLE IF NOT EXISTS samples (
     cell INTEGER,
     scored INTEGER NOT NULL,
     c_control REAL, c_prediction REAL,
+    robot TEXT,
     UNIQUE (task, epoch, step)
 )
 """
@@ -57,7 +67,8 @@ class StepRecord:
     (neighbour generators). `e_u` (eq. 8), `e_s` (prediction error) and `e_p` (eq. 9-10: distance
     from the goal to the reached state, S-space steps) are None when not defined. `cell` is the
     flat confidence-grid index of `s`; `scored` says whether the step updated the confidence,
-    and `c_control`, `c_prediction` are that cell's confidences after the step.
+    and `c_control`, `c_prediction` are that cell's confidences after the step. `robot` is the
+    instance of the robot that took the step (None: not known, e.g. the planar arm).
     """
 
     task: str
@@ -81,6 +92,7 @@ class StepRecord:
     scored: bool
     c_control: float | None
     c_prediction: float | None
+    robot: str | None = None
 
 
 _COLUMNS = [f.name for f in fields(StepRecord)]
@@ -128,10 +140,19 @@ class SampleStore:
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self._lock = threading.Lock()
+        existed = self.path.exists()
         self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
-        self._db.execute("PRAGMA journal_mode=WAL")
-        self._db.execute("PRAGMA synchronous=FULL")
-        self._db.execute(_SCHEMA)
+        try:
+            if existed and self._db.execute("PRAGMA quick_check").fetchone()[0] != "ok":
+                raise sqlite3.DatabaseError("quick_check failed")
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=FULL")
+            self._db.execute(_SCHEMA)
+            if "robot" not in {row[1] for row in self._db.execute("PRAGMA table_info(samples)")}:
+                self._db.execute("ALTER TABLE samples ADD COLUMN robot TEXT")  # a store from before the column
+        except sqlite3.DatabaseError as e:
+            self._db.close()
+            raise RunFolderError(f"{self.path}: not a readable sample store ({e})") from None
 
     def add(self, rec: StepRecord) -> None:
         """Commit one step; a NaN or infinite number in any field raises BadSample (nothing is written)."""
@@ -160,6 +181,22 @@ class SampleStore:
             sql, args = sql + " AND epoch = ?", [*args, epoch]
         with self._lock:
             return int(self._db.execute(sql, args).fetchone()[0])
+
+    def digest(self, epoch: int) -> str:
+        """SHA-256 of every row of epochs up to `epoch`, in the order taken: what a checkpoint of that
+        epoch was trained on."""
+        sql = f"SELECT {', '.join(_COLUMNS)} FROM samples WHERE epoch <= ? ORDER BY id"
+        h = hashlib.sha256()
+        with self._lock:
+            for row in self._db.execute(sql, (epoch,)):
+                h.update(json.dumps(row).encode())
+        return h.hexdigest()
+
+    def robots(self) -> list[str | None]:
+        """The robot instances of the stored rows, in the order they first appear."""
+        with self._lock:
+            rows = self._db.execute("SELECT robot FROM samples GROUP BY robot ORDER BY MIN(id)").fetchall()
+        return [r[0] for r in rows]
 
     def delete_after(self, epoch: int) -> int:
         """Remove rows of epochs after `epoch` (a fresh start over an old folder); returns how many."""
@@ -200,7 +237,12 @@ def save_checkpoint(path: str | Path, state: dict) -> None:
 
 
 def load_checkpoint(path: str | Path) -> dict:
-    return torch.load(path, weights_only=True)
+    """The checkpoint's state; a file torch cannot read is a RunFolderError naming it."""
+    try:
+        return torch.load(path, weights_only=True)
+    except Exception as e:  # torch raises RuntimeError, pickle and zip errors, EOFError for a damaged file
+        first = (str(e).strip().splitlines() or [""])[0]
+        raise RunFolderError(f"{path}: damaged checkpoint ({type(e).__name__}: {first})") from None
 
 
 def checkpoint_path(folder: str | Path, epoch: int) -> Path:

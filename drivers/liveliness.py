@@ -3,6 +3,10 @@
 A token lives as long as the session that declared it: a daemon that exits, crashes or is killed
 disappears within milliseconds (its TCP link closes); a hung one after the transport lease
 (`ZenohConfig.lease_ms`, 10 s by default).
+
+Beside each token a second one, `<robot>/alive/<daemon>/<instance>`, names the instance: the Zenoh id
+of the declaring session, new for every start of a daemon. A watcher reports it (`instance(daemon)`)
+and never as a daemon of its own, so a learner can tell which robot instance produced a sample.
 """
 
 from __future__ import annotations
@@ -21,9 +25,23 @@ class LivelinessTimeout(TimeoutError):
     """A daemon did not appear (or disappear) within the timeout."""
 
 
-def declare_alive(session: zenoh.Session, robot: str, daemon: str) -> zenoh.LivelinessToken:
+class AliveToken:
+    """The two tokens of one daemon: `<robot>/alive/<daemon>` and its instance's."""
+
+    def __init__(self, session: zenoh.Session, robot: str, daemon: str):
+        self.instance = str(session.info.zid())
+        # The instance first: a watcher that sees the daemon appear finds its instance already there.
+        self._instance = session.liveliness().declare_token(f"{alive_key(robot, daemon)}/{self.instance}")
+        self._token = session.liveliness().declare_token(alive_key(robot, daemon))
+
+    def undeclare(self) -> None:
+        self._token.undeclare()
+        self._instance.undeclare()
+
+
+def declare_alive(session: zenoh.Session, robot: str, daemon: str) -> AliveToken:
     """Announce `daemon` of `robot`; `token.undeclare()` (or closing the session) withdraws it."""
-    return session.liveliness().declare_token(alive_key(robot, daemon))
+    return AliveToken(session, robot, daemon)
 
 
 def wait_for_alive(session: zenoh.Session, robot: str, daemon: str, timeout: float) -> None:
@@ -41,12 +59,21 @@ class LivelinessWatcher:
         self._on_change = on_change
         self._cond = threading.Condition(threading.Lock())
         self._alive: set[str] = set()
+        self._instances: dict[str, str] = {}  # daemon -> the instance its token names
         # history=True reports the tokens already there, so nothing alive before this call is missed
         self._sub = session.liveliness().declare_subscriber(f"{self._prefix}**", self._on_sample, history=True)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        daemon = str(sample.key_expr).removeprefix(self._prefix)
+        daemon, _, instance = str(sample.key_expr).removeprefix(self._prefix).partition("/")
         alive = sample.kind == zenoh.SampleKind.PUT
+        if instance:
+            with self._cond:
+                if alive:
+                    self._instances[daemon] = instance
+                elif self._instances.get(daemon) == instance:
+                    del self._instances[daemon]
+                self._cond.notify_all()
+            return
         with self._cond:
             if (daemon in self._alive) == alive:
                 return
@@ -63,12 +90,25 @@ class LivelinessWatcher:
         with self._cond:
             return frozenset(self._alive)
 
+    def instance(self, daemon: str, timeout: float = 1.0) -> str | None:
+        """The instance of `daemon` (the Zenoh id of its session), waiting up to `timeout` for its token;
+        None if it has none (a daemon declared by other code than `declare_alive`)."""
+        with self._cond:
+            self._cond.wait_for(lambda: daemon in self._instances, timeout)
+            return self._instances.get(daemon)
+
     def wait(self, daemon: str, alive: bool = True, timeout: float = 10.0) -> None:
         """Block until `daemon` is alive (or, with `alive=False`, gone); raises LivelinessTimeout."""
         with self._cond:
             if not self._cond.wait_for(lambda: (daemon in self._alive) == alive, timeout):
                 state = "alive" if alive else "gone"
                 raise LivelinessTimeout(f"{alive_key(self.robot, daemon)} not {state} within {timeout:g} s")
+
+    def wait_any(self, daemons: tuple[str, ...], timeout: float | None) -> str | None:
+        """Block until one of `daemons` is alive (None: as long as it takes); returns it, or None on timeout."""
+        with self._cond:
+            self._cond.wait_for(lambda: not self._alive.isdisjoint(daemons), timeout)
+            return next((d for d in daemons if d in self._alive), None)
 
     def close(self) -> None:
         self._sub.undeclare()
