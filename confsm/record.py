@@ -23,9 +23,10 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Iterable
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import can
 import numpy as np
@@ -53,97 +54,73 @@ _B64 = {"type": "string", "contentEncoding": "base64"}
 _NUM = {"type": "number"}
 _VEC = {"type": ["array", "null"], "items": _NUM}
 
+
+def _object(title: str, properties: dict[str, dict], description: str | None = None) -> dict:
+    """The JSON schema of an object; its title is the schema's name."""
+    head = {"title": title} | ({"description": description} if description else {})
+    return head | {"type": "object", "properties": properties}
+
+
+_INT, _BOOL, _STR = {"type": "integer"}, {"type": "boolean"}, {"type": "string"}
+_COUNT = {"type": "integer", "minimum": 0}
+_OPT_NUM = {"type": ["number", "null"]}
+
 SCHEMAS: dict[str, dict] = {
-    "foxglove.RawImage": {
-        "title": "foxglove.RawImage",
-        "description": "A raw image",
-        "type": "object",
-        "properties": {
-            "timestamp": _TIME,
-            "frame_id": {"type": "string"},
-            "width": {"type": "integer", "minimum": 0},
-            "height": {"type": "integer", "minimum": 0},
-            "encoding": {"type": "string"},
-            "step": {"type": "integer", "minimum": 0},
-            "data": _B64,
-        },
-    },
-    "foxglove.CompressedImage": {
-        "title": "foxglove.CompressedImage",
-        "description": "A compressed image",
-        "type": "object",
-        "properties": {"timestamp": _TIME, "frame_id": {"type": "string"}, "data": _B64, "format": {"type": "string"}},
-    },
-    "confsm.MarkerDetection": {
-        "title": "confsm.MarkerDetection",
-        "type": "object",
-        "properties": {
-            "timestamp": _TIME,
-            "frame_id": {"type": "string"},
-            "found": {"type": "boolean"},
-            "x": _NUM,
-            "y": _NUM,
-            "u": _NUM,
-            "v": _NUM,
-            "area": _NUM,
-        },
-    },
-    "confsm.Clock": {
-        "title": "confsm.Clock",
-        "type": "object",
-        "properties": {
-            "time": _NUM,
-            "seq": {"type": "integer"},
-            "frames": {"type": "integer"},
-            "images": {"type": "integer"},
-            "lockstep": {"type": "boolean"},
-        },
-    },
-    "confsm.CanFrame": {
-        "title": "confsm.CanFrame",
-        "type": "object",
-        "properties": {
-            "timestamp": _NUM,
-            "id": {"type": "integer"},
-            "extended": {"type": "boolean"},
-            "remote": {"type": "boolean"},
-            "dlc": {"type": "integer"},
-            "data": _B64,
-        },
-    },
-    "confsm.JointState": {
-        "title": "confsm.JointState",
-        "type": "object",
-        "properties": {
-            "timestamp": _NUM,
-            "board": {"type": "integer"},
-            "name": {"type": "array", "items": {"type": "string"}},
-            "position": {"type": "array", "items": _NUM},
-        },
-    },
-    "confsm.LearnerStep": {
-        "title": "confsm.LearnerStep",
-        "type": "object",
-        "properties": {
-            "task": {"type": "string"},
-            "epoch": {"type": "integer"},
-            "step": {"type": "integer"},
-            "time": _NUM,
-            "mode": {"type": "string", "enum": ["U", "S"]},
-            "s": _VEC,
-            "s_next": _VEC,
-            "u_cmd": _VEC,
-            "u": _VEC,
-            "goal": _VEC,
-            "cell": {"type": ["integer", "null"]},
-            "e_u": {"type": ["number", "null"]},
-            "e_s": {"type": ["number", "null"]},
-            "c_control": {"type": ["number", "null"]},
-            "c_prediction": {"type": ["number", "null"]},
-            "clipped": {"type": "boolean"},
-            "valid": {"type": "boolean"},
-        },
-    },
+    s["title"]: s
+    for s in (
+        _object(
+            "foxglove.RawImage",
+            {
+                "timestamp": _TIME,
+                "frame_id": _STR,
+                "width": _COUNT,
+                "height": _COUNT,
+                "encoding": _STR,
+                "step": _COUNT,
+                "data": _B64,
+            },
+            "A raw image",
+        ),
+        _object(
+            "foxglove.CompressedImage",
+            {"timestamp": _TIME, "frame_id": _STR, "data": _B64, "format": _STR},
+            "A compressed image",
+        ),
+        _object(
+            "confsm.MarkerDetection",
+            {"timestamp": _TIME, "frame_id": _STR, "found": _BOOL, "x": _NUM, "y": _NUM, "u": _NUM, "v": _NUM}
+            | {"area": _NUM},
+        ),
+        _object("confsm.Clock", {"time": _NUM, "seq": _INT, "frames": _INT, "images": _INT, "lockstep": _BOOL}),
+        _object(
+            "confsm.CanFrame",
+            {"timestamp": _NUM, "id": _INT, "extended": _BOOL, "remote": _BOOL, "dlc": _INT, "data": _B64},
+        ),
+        _object(
+            "confsm.JointState",
+            {
+                "timestamp": _NUM,
+                "board": _INT,
+                "name": {"type": "array", "items": _STR},
+                "position": {"type": "array", "items": _NUM},
+            },
+        ),
+        _object(
+            "confsm.LearnerStep",
+            {
+                "task": _STR,
+                "epoch": _INT,
+                "step": _INT,
+                "time": _NUM,
+                "mode": {"type": "string", "enum": ["U", "S"]},
+                **{k: _VEC for k in ("s", "s_next", "u_cmd", "u", "goal")},
+                "cell": {"type": ["integer", "null"]},
+                **{k: _OPT_NUM for k in ("e_u", "e_s", "c_control", "c_prediction")},
+                "clipped": _BOOL,
+                "valid": _BOOL,
+            },
+        ),
+    )
 }
 
 
@@ -249,7 +226,74 @@ def can_message(msg: can.Message) -> dict:
     }
 
 
-class RobotRecorder:
+def joint_table(robot_cfg: RobotConfig) -> dict[tuple[int, int], tuple[str, float]]:
+    """(board, channel) -> (joint name, ticks per degree) of every joint on the robot's CAN bus."""
+    return {
+        (j.board, j.channel): (j.name, j.ticks_per_deg) for part in robot_cfg.can.parts.values() for j in part.joints
+    }
+
+
+def joint_angles(msg: can.Message, joints: dict[tuple[int, int], tuple[str, float]]) -> tuple[int, list] | None:
+    """(board, [(joint, degrees)]) of a POSITION broadcast, for the joints in `joints`; None for other frames."""
+    try:
+        board, t0, t1 = p.decode_position(msg)
+    except (p.ProtocolError, ValueError, KeyError):
+        return None
+    return board, [(j[0], ticks / j[1]) for ch, ticks in ((0, t0), (1, t1)) if (j := joints.get((board, ch)))]
+
+
+_Tap = TypeVar("_Tap", bound="RobotTap")
+
+
+class RobotTap(ABC):
+    """A robot's cameras (given a `session`) and CAN bus (given a `bus`, read on a thread), for a recorder or a
+    view: a subclass says what to do with each camera frame and each CAN frame; `close()` stops both."""
+
+    def __init__(self, robot_cfg: RobotConfig, session: zenoh.Session | None, bus: can.BusABC | None, thread: str):
+        self.robot, self.bus = robot_cfg.name, bus
+        self.joints = joint_table(robot_cfg)
+        self._stop = threading.Event()
+        cameras = robot_cfg.cameras if session is not None else ()
+        self._cams = [CameraSubscriber(session, self.robot, n, on_frame=self._frame_cb(n)) for n in cameras]
+        self._thread: threading.Thread | None = None
+        if bus is not None:
+            self._thread = threading.Thread(target=self._read_bus, name=thread, daemon=True)
+            self._thread.start()
+
+    @abstractmethod
+    def _frame_cb(self, name: str) -> Callable[[Frame], None]:
+        """The callback of camera `name`'s frames."""
+
+    @abstractmethod
+    def _on_can(self, msg: can.Message) -> None:
+        """Called on the bus thread for each CAN frame."""
+
+    def _read_bus(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self.bus.recv(0.1)
+            except can.CanError:
+                if self._stop.is_set():
+                    return
+                raise
+            if msg is not None:
+                self._on_can(msg)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+        for c in self._cams:
+            c.close()
+
+    def __enter__(self: _Tap) -> _Tap:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class RobotRecorder(RobotTap):
     """Records a robot's traffic into `out` (a McapLog): with a `session`, its cameras (and the marker in
     each frame, with `marker`) and clock; with a `bus`, every CAN frame and the joint angles in them.
 
@@ -264,26 +308,11 @@ class RobotRecorder:
         bus: can.BusABC | None = None,
         marker: MarkerConfig | None = None,
     ):
-        self.out, self.cfg, self.bus, self.marker = out, robot_cfg, bus, marker
-        self.robot = robot_cfg.name
-        self._stop = threading.Event()
-        self._cams: list[CameraSubscriber] = []
-        self._clock_sub = None
-        self._thread: threading.Thread | None = None
-        self.joints = {
-            (j.board, j.channel): (j.name, j.ticks_per_deg)
-            for part in robot_cfg.can.parts.values()
-            for j in part.joints
-        }
-        if session is not None:
-            for name in robot_cfg.cameras:
-                self._cams.append(CameraSubscriber(session, self.robot, name, on_frame=self._frame_cb(name)))
-            self._clock_sub = session.declare_subscriber(clock_key(self.robot), self._on_tick)
-        if bus is not None:
-            self._thread = threading.Thread(target=self._read_bus, name="confsm-record-can", daemon=True)
-            self._thread.start()
+        self.out, self.cfg, self.marker = out, robot_cfg, marker
+        super().__init__(robot_cfg, session, bus, "confsm-record-can")
+        self._clock_sub = None if session is None else session.declare_subscriber(clock_key(self.robot), self._on_tick)
 
-    def _frame_cb(self, name: str):
+    def _frame_cb(self, name: str) -> Callable[[Frame], None]:
         topic = f"/{image_key(self.robot, name)}"
 
         def on_frame(frame: Frame) -> None:
@@ -314,46 +343,19 @@ class RobotRecorder:
         }
         self.out.write(f"/{self.robot}/clock", "confsm.Clock", tick.time, msg, sequence=tick.seq)
 
-    def _read_bus(self) -> None:
-        topic, joints = f"/{self.robot}/can", f"/{self.robot}/joints"
-        while not self._stop.is_set():
-            try:
-                msg = self.bus.recv(0.1)
-            except can.CanError:
-                if self._stop.is_set():
-                    return
-                raise
-            if msg is None:
-                continue
-            self.out.write(topic, "confsm.CanFrame", msg.timestamp, can_message(msg))
-            try:
-                board, t0, t1 = p.decode_position(msg)
-            except (p.ProtocolError, ValueError, KeyError):
-                continue
-            names, pos = [], []
-            for ch, ticks in ((0, t0), (1, t1)):
-                j = self.joints.get((board, ch))
-                if j is not None:
-                    names.append(j[0])
-                    pos.append(ticks / j[1])
-            if names:
-                m = {"timestamp": msg.timestamp, "board": board, "name": names, "position": pos}
-                self.out.write(joints, "confsm.JointState", msg.timestamp, m)
+    def _on_can(self, msg: can.Message) -> None:
+        self.out.write(f"/{self.robot}/can", "confsm.CanFrame", msg.timestamp, can_message(msg))
+        angles = joint_angles(msg, self.joints)
+        if angles and angles[1]:
+            board, named = angles
+            names, degrees = (list(x) for x in zip(*named, strict=True))
+            m = {"timestamp": msg.timestamp, "board": board, "name": names, "position": degrees}
+            self.out.write(f"/{self.robot}/joints", "confsm.JointState", msg.timestamp, m)
 
     def close(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(5.0)
-        for c in self._cams:
-            c.close()
+        super().close()
         if self._clock_sub is not None:
             self._clock_sub.undeclare()
-
-    def __enter__(self) -> RobotRecorder:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def _vec(v: np.ndarray | None) -> list[float] | None:
@@ -401,18 +403,19 @@ def record_robot(
 ) -> dict[str, int]:
     """Record `robot_cfg`'s robot through `session` and `bus` for `duration` wall seconds (None: until
     SIGINT/SIGTERM or KeyboardInterrupt); returns the message count per topic."""
-    with McapLog(path, robot_metadata(robot_cfg)) as out:
-        with RobotRecorder(out, robot_cfg, session, bus, marker):
-            try:
-                if duration is None:
-                    from confsm.cli import wait_for_signal
+    with McapLog(path, robot_metadata(robot_cfg)) as out, RobotRecorder(out, robot_cfg, session, bus, marker):
+        try:
+            if duration is None:
+                from confsm.cli import wait_for_signal
 
-                    wait_for_signal()
-                else:
-                    time.sleep(duration)
-            except KeyboardInterrupt:
-                pass
-        return dict(out.counts)
+                wait_for_signal()
+            else:
+                time.sleep(duration)
+        except KeyboardInterrupt:
+            pass
+    # Counted once the file is closed: a camera callback still running as the recorder closes may write
+    # one more message, and the counts must be the file's.
+    return dict(out.counts)
 
 
 # ------------------------------------------------------------------ replay

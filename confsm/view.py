@@ -18,14 +18,15 @@ import logging
 import os
 import sqlite3
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import can
 import numpy as np
 
-from drivers.camera import CameraSubscriber, Frame
-from drivers.can import protocol as p
+from confsm.record import RobotTap, joint_angles
+from drivers.camera import Frame
 
 if TYPE_CHECKING:
     import rerun as rr
@@ -63,7 +64,7 @@ def close_stream(rec: rr.RecordingStream) -> None:
     rec.disconnect()
 
 
-class RobotView:
+class RobotView(RobotTap):
     """Logs a robot's cameras (with the marker `detect_marker` finds) and joints to a Rerun stream."""
 
     def __init__(
@@ -76,35 +77,22 @@ class RobotView:
     ):
         from confsm.vision import MarkerConfig
 
-        self.rec, self.robot, self.bus = rec, robot_cfg.name, bus
+        self.rec = rec
         self.marker = marker or MarkerConfig()
         self.counts = {"images": 0, "markers": 0, "joints": 0}
         self._lock = threading.Lock()  # one thread logs at a time: the time cursor is per stream
-        self._stop = threading.Event()
-        self.joints = {
-            (j.board, j.channel): (j.name, j.ticks_per_deg)
-            for part in robot_cfg.can.parts.values()
-            for j in part.joints
-        }
-        self._layout(list(robot_cfg.cameras) if session else [])
-        self._cams = [
-            CameraSubscriber(session, self.robot, n, on_frame=self._frame_cb(n))
-            for n in (robot_cfg.cameras if session else ())
-        ]
-        self._thread = None
-        if bus is not None:
-            self._thread = threading.Thread(target=self._read_bus, name="confsm-view-can", daemon=True)
-            self._thread.start()
+        self._layout(robot_cfg.name, list(robot_cfg.cameras) if session else [])
+        super().__init__(robot_cfg, session, bus, "confsm-view-can")
 
-    def _layout(self, cameras: list[str]) -> None:
+    def _layout(self, robot: str, cameras: list[str]) -> None:
         """The cameras side by side (image and marker in one view), all joints in one plot."""
         import rerun.blueprint as rrb
 
-        views = [rrb.Spatial2DView(origin=f"{self.robot}/cam/{n}", name=n) for n in cameras]
-        views.append(rrb.TimeSeriesView(origin=f"{self.robot}/joints", name="joint angles (deg)"))
+        views = [rrb.Spatial2DView(origin=f"{robot}/cam/{n}", name=n) for n in cameras]
+        views.append(rrb.TimeSeriesView(origin=f"{robot}/joints", name="joint angles (deg)"))
         self.rec.send_blueprint(rrb.Blueprint(rrb.Horizontal(*views), collapse_panels=True))
 
-    def _frame_cb(self, name: str):
+    def _frame_cb(self, name: str) -> Callable[[Frame], None]:
         import rerun as rr
 
         from confsm.vision import detect_marker
@@ -124,40 +112,17 @@ class RobotView:
 
         return on_frame
 
-    def _read_bus(self) -> None:
+    def _on_can(self, msg: can.Message) -> None:
         import rerun as rr
 
-        while not self._stop.is_set():
-            try:
-                msg = self.bus.recv(0.1)
-            except can.CanError:
-                return
-            if msg is None:
-                continue
-            try:
-                board, t0, t1 = p.decode_position(msg)
-            except (p.ProtocolError, ValueError, KeyError):
-                continue
-            with self._lock:
-                self.rec.set_time(TIMELINE, timestamp=msg.timestamp)
-                for ch, ticks in ((0, t0), (1, t1)):
-                    j = self.joints.get((board, ch))
-                    if j is not None:
-                        self.rec.log(f"{self.robot}/joints/{j[0]}", rr.Scalars(ticks / j[1]))
-                        self.counts["joints"] += 1
-
-    def close(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(5.0)
-        for c in self._cams:
-            c.close()
-
-    def __enter__(self) -> RobotView:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+        angles = joint_angles(msg, self.joints)
+        if angles is None:
+            return
+        with self._lock:
+            self.rec.set_time(TIMELINE, timestamp=msg.timestamp)
+            for joint, degrees in angles[1]:
+                self.rec.log(f"{self.robot}/joints/{joint}", rr.Scalars(degrees))
+                self.counts["joints"] += 1
 
 
 class RunView:
