@@ -357,8 +357,8 @@ def test_drivers_monitor_under_tmux_shows_a_zenoh_session_with_no_errors(host_se
 
     try:
         with can.Bus(interface="zenoh", channel=channel) as bus:
-            probe = p.encode_discovery()  # until the monitor's subscription is routed
-            deadline = time.monotonic() + WAIT
+            probe = p.encode_discovery()  # until the monitor has started and its subscription is routed
+            deadline = time.monotonic() + 2 * WAIT
             while "BOOT_DISCOVER(" not in (shown := screen()):
                 assert time.monotonic() < deadline, f"the monitor shows no probe:\n{shown}"
                 bus.send(probe)
