@@ -219,6 +219,11 @@ class EvaluationConfig:
     workspace_targets: int = 0
     workspace_steps: int = 25
     at_samples: list[int] = field(default_factory=list)
+    # Beyond the paper (issue #16): `start: rest` builds trials that all start from the rest pose (the
+    # task's joints where the robot starts), with `targets` babbling states far apart over the reachable
+    # state space (farthest-point order), each kept only if a scripted servo reaches it from rest within
+    # `tolerance` in `steps - 1` commands. `babbling`: each trial starts `horizon` babbling steps before its target.
+    start: Literal["babbling", "rest"] = "babbling"
 
     def validate(self) -> None:
         if min(self.babbling_steps or 1, self.targets, self.horizon, self.prediction_samples, self.steps) < 1:

@@ -261,15 +261,23 @@ def _farthest(points: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarra
     return np.array(chosen)
 
 
+def _seen_and_picked(
+    task: TaskConfig, b: _Babble, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The instants whose state was seen (mask), the clean seen transitions, and the prediction samples
+    drawn from them (indices of their first instant)."""
+    seen = ~np.isnan(b.s).any(1)
+    trans = np.flatnonzero(seen[:-1] & seen[1:] & b.clean)
+    return seen, trans, rng.permutation(trans)[: task.evaluation.prediction_samples]
+
+
 def _heldout_from(
     name: str, task: TaskConfig, b: _Babble, rng: np.random.Generator, meta: dict[str, Any], n_trials: int | None
 ) -> HeldOut:
     """Pick `n_trials` trials (all candidates if None), in farthest-point order, and the prediction
     samples from a babbling run."""
     ev, dist = task.evaluation, state_distance(task)
-    seen = ~np.isnan(b.s).any(1)
-    trans = np.flatnonzero(seen[:-1] & seen[1:] & b.clean)
-    pick = rng.permutation(trans)[: ev.prediction_samples]
+    seen, trans, pick = _seen_and_picked(task, b, rng)
     cmap = ConfidenceMap(task.confidence.grid, np.asarray(task.state_low), np.asarray(task.state_high))
     h = ev.horizon
     fixed = task.exploration.goal == "fixed"
@@ -338,11 +346,66 @@ def _servo_checked(
     return ho.trials(np.array(keep))
 
 
+def _rest_trials(
+    name: str, task: TaskConfig, b: _Babble, env: Environment, rng: np.random.Generator, meta: dict[str, Any]
+) -> HeldOut:
+    """`evaluation.start: rest` (issue #16): every trial starts from the rest pose `b.q[0]` (where the babbling
+    started); the targets are seen states in farthest-point order, each kept if a `BroydenServo` (its
+    Jacobian estimated at rest, reset before each try) reaches it within `tolerance` in `steps - 1`
+    commands, one to spare, until `targets` are kept or 4 x `targets` were tried."""
+    ev, dist, tol = task.evaluation, state_distance(task), tolerance(task)
+    seen, _, pick = _seen_and_picked(task, b, rng)
+    states, rest = b.s[seen], b.q[0]
+    env.move_to(rest)
+    start_s = env.observe()
+    if start_s is None:
+        raise RuntimeError(f"task {name}: the state is not seen at the rest pose {rest.tolist()}")
+    servo = BroydenServo(env, start_s, command_box(task.motor), done=lambda s: float(dist(s, servo.goal)) <= tol)
+    servo(0)  # only the finite-difference Jacobian at rest
+    if servo.jac is None:
+        raise RuntimeError(f"task {name}: the state was lost while probing the joints at the rest pose")
+    jac_rest, keep = servo.jac.copy(), []
+    for i in _farthest(states, 4 * ev.targets, rng):
+        env.move_to(rest)
+        servo.goal, servo.jac = states[i], jac_rest.copy()
+        s = servo(max(1, ev.steps - 1))
+        if s is not None and float(dist(s, states[i])) <= tol:
+            keep.append(i)
+            if len(keep) == ev.targets:
+                break
+    if not keep:
+        raise RuntimeError(f"task {name}: the scripted servo reached none of the targets from the rest pose")
+    n = len(keep)
+    return HeldOut(
+        task=name,
+        states=states,
+        pred_s=b.s[pick],
+        pred_u=b.u[pick],
+        pred_ds=b.s[pick + 1] - b.s[pick],
+        start_q=np.tile(rest, (n, 1)),
+        start_s=np.tile(start_s, (n, 1)),
+        targets=states[np.array(keep)],
+        scene={k: np.tile(v[0], (n, 1)) for k, v in b.scene.items()},
+        meta={**meta, "start": "rest", "rest": rest.tolist(), "babbling_steps": len(b.u), "seen": int(seen.sum())},
+    )
+
+
+def _check_rest(name: str, task: TaskConfig, settled: bool) -> None:
+    """Rest-pose trials need targets of the task's own (a fixed goal or a settled state has none to spread)."""
+    if task.evaluation.start == "rest" and (settled or task.exploration.goal == "fixed"):
+        raise ValueError(f"tasks.{name}.evaluation.start: rest needs targets of its own (no fixed goal, not settled)")
+
+
 def build_heldout(env: Environment, task: TaskConfig, n_samples: int, seed: int, name: str = "task") -> HeldOut:
     """The held-out set of one independent task (James, the planar arm) from `n_samples` babbling steps."""
     rng = np.random.default_rng(seed)
     q0, ev = env.joint_positions(), task.evaluation
+    _check_rest(name, task, False)
     b = _babble(env, task, n_samples, rng)
+    if ev.start == "rest":
+        ho = _rest_trials(name, task, b, env, rng, {"seed": seed})
+        env.move_to(q0)
+        return ho
     fixed = task.exploration.goal == "fixed"
     ho = _heldout_from(name, task, b, rng, {"seed": seed}, None if fixed else ev.targets)
     if fixed:
@@ -413,6 +476,7 @@ def build_heldouts(
             if tasks is not None and name not in tasks:
                 continue
             ev = task.evaluation
+            _check_rest(name, task, name in settled)
             rng = np.random.default_rng([ev.seed, list(cfg.tasks).index(name)])
             n_babble = ev.babbling_steps or (400 if name in settled else 3000)
             say(f"held-out set for {name}: {n_babble} babbling steps")
@@ -426,8 +490,11 @@ def build_heldouts(
             b = _babble(env, task, n_babble, rng, settle=settle, scene_envs=others, between=between)
             fixed = task.exploration.goal == "fixed"
             meta = {"seed": ev.seed, "settled_by": settled.get(name)}
-            ho = _heldout_from(name, task, b, rng, meta, None if fixed else ev.targets)
-            out[name] = _servo_checked(ho, env, task, others, ev.targets) if fixed else ho
+            if ev.start == "rest":
+                out[name] = _rest_trials(name, task, b, env, rng, meta)
+            else:
+                ho = _heldout_from(name, task, b, rng, meta, None if fixed else ev.targets)
+                out[name] = _servo_checked(ho, env, task, others, ev.targets) if fixed else ho
             if on_built is not None:
                 on_built(name, out[name])
             say(f"held-out set for {name}: {int(out[name].meta['seen'])} states seen, {len(out[name].targets)} trials")

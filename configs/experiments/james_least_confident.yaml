@@ -25,6 +25,8 @@ tasks:
     confidence: {kind: map, grid: [8, 8]}
     # What the paper's next sentence describes: s* = the least confident neighbouring cell; no fixes.
     exploration: {mode: active, goal: least_confident_neighbour}
-    # Held-out reaching every 5 epochs (0, 5, ..., 20, the epochs of Fig. 5): each evaluation is 80
-    # motions of robot time; `--set tasks.reach.evaluation.every=1` for finer learning curves.
-    evaluation: {every: 5}
+    # Held-out reaching (issue #16): 16 targets far apart over the image, each reached from the rest pose
+    # in 10 closed-loop S-space commands (a scripted servo needs at most 9: heldout/james_reach_rest.npz,
+    # `confsm heldout`), at epochs 0 and 20: each evaluation is 16 x (1 + 10) = 176 motions of robot
+    # time; `--set tasks.reach.evaluation.every=2` for learning curves.
+    evaluation: {heldout: heldout/james_reach_rest.npz, start: rest, targets: 16, steps: 10, every: 20}

@@ -1,0 +1,32 @@
+# James, 2-D visual reaching (paper section III-B, Table II/III): active motor babbling with the paper's
+# literal rule (the main job, james_active.yaml, is the best active variant).
+# s = the green hand marker (x, y) in the eye camera; u = displacements of the upper-arm
+# roll (r_shoulder_yaw) and the shoulder pitch (r_shoulder_pitch). Every value not set here
+# is the paper's (Table III) or our documented choice (confsm/config.py).
+name: james_literal
+environment: robot
+robot: ../robots/james.yaml
+# Embedded runs drive the simulator unpaced: the learner paces itself in robot time.
+robot_overrides: ["sim.realtime_factor=max"]
+seed: 0
+epochs: 20
+steps_per_epoch: 30
+iterations: 10000
+dt: 1.0
+tasks:
+  reach:
+    part: right_arm
+    joints: [r_shoulder_yaw, r_shoulder_pitch]
+    state:
+      kind: marker
+      cameras: [eye]
+    state_low: [0.0, 0.0]
+    state_high: [320.0, 240.0]
+    confidence: {kind: map, grid: [8, 8]}
+    # The paper's literal James rule: s* = the most confident neighbouring cell.
+    exploration: {mode: active, goal: most_confident_neighbour}
+    # Held-out reaching (issue #16): 16 targets far apart over the image, each reached from the rest pose
+    # in 10 closed-loop S-space commands (a scripted servo needs at most 9: heldout/james_reach_rest.npz,
+    # `confsm heldout`), at epochs 0 and 20: each evaluation is 16 x (1 + 10) = 176 motions of robot
+    # time; `--set tasks.reach.evaluation.every=2` for learning curves.
+    evaluation: {heldout: heldout/james_reach_rest.npz, start: rest, targets: 16, steps: 10, every: 20}
