@@ -28,7 +28,7 @@ import numpy as np
 from confsm.confidence import ConfidenceMap
 from confsm.heldout import HeldOut
 from confsm.progress import Progress
-from confsm.run_folder import eval_file
+from confsm.run_folder import eval_file, read_metrics
 from confsm.state_space import Distance, Model, command_box, s_space_command, state_distance, tolerance
 
 if TYPE_CHECKING:
@@ -328,4 +328,36 @@ def make_evaluators(
     out: list = [HeldOutEvaluator(cfg, heldouts, envs, out_dir, progress)] if heldouts else []
     if any(t.evaluation.workspace_targets > 0 for t in cfg.tasks.values()):
         out.append(WorkspaceEvaluator(cfg, envs))  # issue #16: the redundant-arm workspace evaluation
+    return out
+
+
+def summary_lines(cfg: ExperimentConfig, run_dir: str | Path) -> list[str]:
+    """What a finished run shows last (issue #16): per task, the last held-out (or workspace) reaching error
+    and at how many samples, the coverage of the reachable cells and the S-space share of all steps; then
+    where the figures are. Read back from the run folder, so a resumed run sums its whole history."""
+    from confsm.config import ROBOT_ENVIRONMENTS
+
+    rows, run = read_metrics(run_dir, missing_ok=True), Path(run_dir)
+    out = []
+    for name, task in cfg.tasks.items():
+        mine = [r["tasks"][name] for r in rows if name in r.get("tasks", {})]
+        if not mine:
+            continue
+        key = "workspace_reach_error" if any(m.get("workspace_reach_error") is not None for m in mine) else None
+        key = key or "heldout_reach_error"
+        unit = {"marker": " px", "joints": " deg"}[task.state.kind] if cfg.environment in ROBOT_ENVIRONMENTS else ""
+        parts = []
+        reached = [m for m in mine if m.get(key) is not None]
+        if reached:
+            what = "workspace" if key.startswith("workspace") else "held-out"
+            parts.append(f"{what} reaching error {reached[-1][key]:.2f}{unit} at {reached[-1]['samples']} samples")
+        if mine[-1].get("heldout_coverage") is not None:
+            parts.append(f"coverage {mine[-1]['heldout_coverage']:.2f} of the reachable cells")
+        steps = sum(m["epoch_steps"] for m in mine)
+        share = sum(m["s_space_steps"] for m in mine) / steps if steps else 0.0
+        parts.append(f"S-space share {share:.2f} of {steps} steps")
+        out.append(f"confsm: {name}: " + ", ".join(parts))
+    figures = sorted(p.name for p in run.glob("*.png"))
+    if figures:
+        out.append(f"confsm: figures in {run}: " + ", ".join(figures))
     return out

@@ -27,6 +27,7 @@ from confsm.metrics import (
     prediction_errors,
     reach_trials,
     reachable_cells,
+    summary_lines,
 )
 from confsm.planar import PlanarArm, make_planar_envs
 from confsm.state_space import command_box, state_distance
@@ -263,3 +264,22 @@ def test_heldouts_are_saved_as_they_are_built(tmp_path, head_setup):
     paths = write_heldouts(cfg, exp, envs, tasks=["fixation"])
     assert paths == [tmp_path / "heldout" / "icub_fixation.npz"] and paths[0].exists()
     assert not (tmp_path / "heldout" / "icub_reaching.npz").exists()
+
+
+def test_summary_names_the_last_reaching_error_coverage_s_space_share_and_figures(tmp_path):
+    cfg = load_experiment(ROOT / "configs/experiments/james_passive.yaml")
+    base = {"epoch_steps": 30, "s_space_steps": 0, "samples": 30, "heldout_coverage": 0.2}
+    rows = [
+        {"epoch": 0, "tasks": {"reach": {**base, "epoch_steps": 0, "samples": 0, "heldout_reach_error": 90.0}}},
+        {"epoch": 1, "tasks": {"reach": {**base, "s_space_steps": 6, "heldout_reach_error": 1.25}}},
+        {"epoch": 2, "tasks": {"reach": {**base, "samples": 60, "s_space_steps": 12, "heldout_coverage": 0.5}}},
+    ]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (tmp_path / "fig5_s_space.png").write_bytes(b"")
+    lines = summary_lines(cfg, tmp_path)
+    assert lines == [
+        "confsm: reach: held-out reaching error 1.25 px at 30 samples, coverage 0.50 of the reachable cells, "
+        "S-space share 0.30 of 60 steps",
+        f"confsm: figures in {tmp_path}: fig5_s_space.png",
+    ]
+    assert summary_lines(cfg, tmp_path / "missing") == []  # a run that never started says nothing
