@@ -146,7 +146,7 @@ class _Run:
         if ckpt is not None and cfg_file.exists():
             saved = yaml.safe_load(cfg_file.read_text())
             if same_run(saved) != same_run(mine):
-                raise ValueError(f"{cfg_file} differs from this config (only {RESUMABLE} may change on resume)")
+                raise RunFolderError(f"{cfg_file} differs from this config (only {RESUMABLE} may change on resume)")
         # Nothing is written before the checkpoint and the store are known to be this run's.
         state = load_checkpoint(ckpt) if ckpt is not None else None
         self.store = SampleStore(self.out / STORE)

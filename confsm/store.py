@@ -241,7 +241,7 @@ def load_checkpoint(path: str | Path) -> dict:
     try:
         return torch.load(path, weights_only=True)
     except Exception as e:  # torch raises RuntimeError, pickle and zip errors, EOFError for a damaged file
-        first = (str(e).strip().splitlines() or [""])[0]
+        first = (str(e).strip().splitlines() or [""])[0].split(". ")[0]  # torch's first sentence says it
         raise RunFolderError(f"{path}: damaged checkpoint ({type(e).__name__}: {first})") from None
 
 

@@ -172,3 +172,51 @@ def test_the_simulator_logs_learners_connecting_and_leaving(command, tmp_path):
         p.proc.terminate()
         p.finish(30)
     assert not any("OpenGL" in line for line in p.seen), p.seen
+
+
+def one_line_exit_2(args: list[str], names: str) -> str:
+    """Runs `confsm ARGS`, which must fail with exit 2 and a last line naming `names`, no traceback."""
+    done = subprocess.run(
+        [sys.executable, "-m", "confsm.cli", *args], cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert "Traceback" not in done.stderr, done.stderr
+    last = done.stderr.strip().splitlines()[-1]
+    assert names in last, done.stderr
+    return last
+
+
+def test_a_resume_refuses_a_wrong_or_damaged_checkpoint_or_store_before_writing(tmp_path):
+    """Old code: epoch 1's checkpoint copied over epoch 2's was taken, metrics.jsonl rewritten from it; a
+    damaged checkpoint or database gave a traceback."""
+    import shutil
+
+    out = tmp_path / "run"
+    run = ["run", str(PLANAR), "--out", str(out), *QUICK]
+    p = confsm(*run, "--set", "epochs=2")
+    assert p.finish() == 0, p.seen
+    ckpts = out / "checkpoints"
+    good = (ckpts / "epoch_002.pt").read_bytes()
+    written = {f: (out / f).read_bytes() for f in ("metrics.jsonl", "config.yaml")}
+    resume = [*run, "--resume", "--set", "epochs=3"]
+
+    shutil.copy(ckpts / "epoch_001.pt", ckpts / "epoch_002.pt")
+    last = one_line_exit_2(resume, str(ckpts / "epoch_002.pt"))
+    assert "holds epoch 1, its name says epoch 2" in last
+    assert {f: (out / f).read_bytes() for f in written} == written  # nothing rewritten
+
+    (ckpts / "epoch_002.pt").write_bytes(good)
+    db = sqlite3.connect(out / "samples.sqlite")
+    db.execute("UPDATE samples SET u_cmd = '[1.0, 1.0]' WHERE epoch = 1 AND step = 0")
+    db.commit()
+    db.close()
+    assert "store digest" in one_line_exit_2(resume, str(ckpts / "epoch_002.pt"))
+    assert {f: (out / f).read_bytes() for f in written} == written
+
+    (ckpts / "epoch_002.pt").write_bytes(good[:200])
+    assert "damaged checkpoint" in one_line_exit_2(resume, str(ckpts / "epoch_002.pt"))
+    (ckpts / "epoch_002.pt").write_bytes(good)
+    (out / "samples.sqlite").write_bytes(b"garbage" * 1000)
+    for extra in ("samples.sqlite-wal", "samples.sqlite-shm"):
+        (out / extra).unlink(missing_ok=True)
+    assert "not a readable sample store" in one_line_exit_2(resume, str(out / "samples.sqlite"))

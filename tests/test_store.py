@@ -170,3 +170,62 @@ def test_a_non_finite_sample_is_refused_naming_the_field(tmp_path, field, value)
         assert store.count() == 0
         store.add(record(0))  # a good one still goes in
         assert store.count() == 1
+
+
+OLD_SCHEMA = """
+CREATE TABLE samples (
+    id INTEGER PRIMARY KEY, task TEXT NOT NULL, epoch INTEGER NOT NULL, step INTEGER NOT NULL, time REAL NOT NULL,
+    s TEXT, s_next TEXT, u_cmd TEXT NOT NULL, u TEXT NOT NULL, ds TEXT, mode TEXT NOT NULL, goal TEXT,
+    goal_cell INTEGER, clipped INTEGER NOT NULL, valid INTEGER NOT NULL, e_u REAL, e_s REAL, e_p REAL,
+    cell INTEGER, scored INTEGER NOT NULL, c_control REAL, c_prediction REAL, UNIQUE (task, epoch, step)
+)
+"""
+
+
+def test_a_store_from_before_the_robot_column_is_migrated_and_rows_name_their_robot(tmp_path):
+    import sqlite3
+
+    path = tmp_path / "samples.sqlite"
+    db = sqlite3.connect(path)
+    db.execute(OLD_SCHEMA)
+    db.execute(
+        "INSERT INTO samples (task, epoch, step, time, u_cmd, u, mode, clipped, valid, scored)"
+        " VALUES ('reach', 1, 0, 0.0, '[1.0, 2.0]', '[1.0, 2.0]', 'U', 0, 0, 0)"
+    )
+    db.commit()
+    db.close()
+    with SampleStore(path) as store:
+        store.add(dataclasses.replace(record(1), robot="instance-b"))
+        got = store.records()
+        assert [(r.step, r.robot) for r in got] == [(0, None), (1, "instance-b")]
+        assert store.robots() == [None, "instance-b"]
+
+
+def test_a_damaged_store_is_one_line_naming_the_file(tmp_path):
+    from confsm.run_folder import RunFolderError
+
+    path = tmp_path / "samples.sqlite"
+    path.write_bytes(b"not a database at all" * 100)
+    with pytest.raises(RunFolderError, match=f"{path}: not a readable sample store") as e:
+        SampleStore(path)
+    assert "\n" not in str(e.value)
+
+
+def test_a_damaged_checkpoint_is_one_line_naming_the_file(tmp_path):
+    from confsm.run_folder import RunFolderError
+
+    path = checkpoint_path(tmp_path, 2)
+    save_checkpoint(path, {"epoch": 2, "w": np.arange(1000.0)})
+    path.write_bytes(path.read_bytes()[:300])
+    with pytest.raises(RunFolderError, match=f"{path}: damaged checkpoint") as e:
+        load_checkpoint(path)
+    assert "\n" not in str(e.value)
+
+
+def test_the_digest_covers_the_rows_up_to_an_epoch(tmp_path):
+    with SampleStore(tmp_path / "samples.sqlite") as store:
+        store.add(record(0))
+        store.add(dataclasses.replace(record(0), epoch=2))
+        d1, d2 = store.digest(1), store.digest(2)
+        store.add(dataclasses.replace(record(1), epoch=2))
+        assert store.digest(1) == d1 and store.digest(2) != d2 and d1 != d2
