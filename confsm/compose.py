@@ -12,6 +12,7 @@ import argparse
 import contextlib
 import dataclasses
 import logging
+import socket
 from pathlib import Path
 from typing import Any
 
@@ -27,12 +28,43 @@ log = logging.getLogger("confsm")
 
 
 def start_robot_side(robot_cfg: RobotConfig, session: Any = None) -> Any:
-    """Construct and start the robot driver named in the robot config."""
+    """Construct and start the robot driver named in the robot config (without a `session`, the driver
+    opens its own, listening on the config's Zenoh endpoints: they are checked free first)."""
     if not robot_cfg.driver:
         raise ConfigError("", "driver", "a robot driver 'module:attr' for a simulated robot", None)
+    check_host(robot_cfg, listen=session is None)
     driver = load_object(robot_cfg.driver)(robot_cfg, session=session)
     driver.start()
     return driver
+
+
+def check_host(robot: RobotConfig, listen: bool) -> None:
+    """What the robot config needs of this host, checked before anything starts: socketcan (the kernel's
+    AF_CAN and the device) for a socketcan bus and, for a process that listens, free TCP ports on the
+    Zenoh endpoints. A ConfigError names the robot and the field."""
+    where, bus = f"robot {robot.name}", robot.can.bus
+    if bus["interface"] == "socketcan":
+        try:
+            socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+        except (AttributeError, OSError) as e:
+            raise ConfigError(
+                where, "can.bus.interface", "an interface this host has (no AF_CAN socket)", str(e)
+            ) from None
+        channel = str(bus.get("channel"))
+        if not Path("/sys/class/net", channel).exists():
+            raise ConfigError(where, "can.bus.channel", "a CAN device of this host (`ip link show`)", channel)
+    for endpoint in robot.zenoh.listen if listen else []:
+        proto, _, addr = endpoint.split("#", 1)[0].partition("/")
+        host, _, port = addr.rpartition(":")
+        if proto not in ("tcp", "tls") or not port.isdigit() or port == "0":
+            continue
+        with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
+            # SO_REUSEADDR as Zenoh sets it: only a listener there makes the bind fail, not a closing link
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                probe.bind((host.strip("[]"), int(port)))
+            except OSError as e:
+                raise ConfigError(where, "zenoh.listen", f"a free port ({e.strerror})", endpoint) from None
 
 
 def _no_none(v: Any) -> Any:
@@ -147,6 +179,7 @@ def resolve_robot(exp: ExperimentConfig, exp_path: Path, robot_over: list[str], 
         # Embedded runs default to lockstep with the simulator: the same seed gives the same run.
         robot = load_robot(exp_path.parent / exp.robot, [*overrides, "sim.sync=lockstep"])
     check_tasks(exp, exp_path, robot)
+    check_host(robot, listen=False)
     return robot
 
 

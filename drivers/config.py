@@ -134,7 +134,11 @@ def from_dict(cls: type[T], data: Mapping[str, Any], *, source: str = "", path: 
             check()
         except ValueError as e:
             if isinstance(e, ConfigError):
-                raise
+                if e.source:
+                    raise
+                # a validate() names the field under its own object: here the file and the full path
+                field = f"{path}.{e.field}" if path and e.field else e.field or path
+                raise ConfigError(source, field, e.expected, e.got) from None
             raise ConfigError(source, path, str(e), "<invalid>") from None
     return obj
 

@@ -220,3 +220,35 @@ def test_a_resume_refuses_a_wrong_or_damaged_checkpoint_or_store_before_writing(
     for extra in ("samples.sqlite-wal", "samples.sqlite-shm"):
         (out / extra).unlink(missing_ok=True)
     assert "not a readable sample store" in one_line_exit_2(resume, str(out / "samples.sqlite"))
+
+
+@pytest.mark.parametrize(
+    ("sets", "field"),
+    [
+        (["robot.can.bus.interface=nosuch"], "field 'can.bus.interface'"),
+        (["robot.can.bus.chanel=james"], "field 'can.bus.chanel'"),
+        # socketcan: no AF_CAN on this host, or no such device where it has one
+        (["robot.can.bus.interface=socketcan", "robot.can.bus.channel=nosuchcan9"], "field 'can.bus."),
+        (["tasks.reach.joints=[r_shoulder_yaw, r_shoulder_pitchx]"], "field 'tasks.reach.joints[1]'"),
+        (["tasks.reach.part=right_armx"], "field 'tasks.reach.part'"),
+        (["tasks.reach.state.cameras=[eyex]"], "field 'tasks.reach.state.cameras[0]'"),
+    ],
+)
+def test_a_bad_robot_or_task_field_is_one_line_before_anything_starts(tmp_path, sets, field):
+    """Old code: tracebacks (exit 1) for the bus; a misspelt joint a KeyError after the simulator had
+    started and the boards were in position mode; a misspelt bus key a 60 s wait."""
+    out = tmp_path / "run"
+    last = one_line_exit_2(["run", str(JAMES_EXP), "--out", str(out), *[a for s in sets for a in ("--set", s)]], field)
+    assert last.startswith("confsm: config error: ")
+    assert not (out / "samples.sqlite").exists()
+
+
+def test_a_zenoh_port_already_taken_is_one_line_before_the_simulator_starts():
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        endpoint = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
+        last = one_line_exit_2(["sim", str(JAMES), "--set", f"zenoh.listen=[{endpoint}]"], "field 'zenoh.listen'")
+    assert endpoint in last and "in use" in last

@@ -2,8 +2,35 @@
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass, field
 from typing import Any
+
+from drivers.config import ConfigError
+
+# What python-can takes for every interface beside its bus class's own parameters (`can.util.load_config`
+# and `BusABC.__init__`).
+COMMON_BUS_KEYS = frozenset(
+    {"interface", "channel", "can_filters", "bitrate", "data_bitrate", "fd", "timing", "auto_reset", "state"}
+)
+
+
+def bus_keys(interface: str) -> frozenset[str] | None:
+    """The `can.bus` keys `interface` takes: its bus class's named parameters and `COMMON_BUS_KEYS`; None
+    when its class does not import here (a missing driver: `make_bus` says so when it opens the bus).
+    An interface python-can does not know raises ValueError."""
+    import can
+    from can.interface import _get_class_for_interface  # python-can's own lookup: built-ins and entry points
+
+    if interface not in can.VALID_INTERFACES:
+        raise ValueError(f"one of python-can's interfaces {sorted(can.VALID_INTERFACES)}")
+    try:
+        cls = _get_class_for_interface(interface)
+    except (ImportError, can.CanInterfaceNotImplementedError):
+        return None
+    params = inspect.signature(cls.__init__).parameters.values()
+    named = {p.name for p in params if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)} - {"self"}
+    return COMMON_BUS_KEYS | named
 
 
 @dataclass
@@ -63,6 +90,15 @@ class CanConfig:
     def validate(self) -> None:
         if "interface" not in self.bus:
             raise ValueError("bus.interface (virtual, socketcan, udp_multicast, zenoh, ...)")
+        interface = self.bus["interface"]
+        try:
+            keys = bus_keys(interface)
+        except ValueError as e:
+            raise ConfigError("", "bus.interface", str(e), interface) from None
+        unknown = sorted(set(self.bus) - keys) if keys is not None else []
+        if unknown:  # python-can would pass it on unread: a misspelt channel meant a bus nobody else is on
+            key = unknown[0]
+            raise ConfigError("", f"bus.{key}", f"a key of the {interface} interface {sorted(keys)}", self.bus[key])
         seen: dict[tuple[int, int], str] = {}
         for part in self.parts.values():
             for j in part.joints:
