@@ -169,6 +169,7 @@ def test_an_unknown_model_is_named_with_the_known_ones(model_cache):
     [
         ("sim.cameras.left.mount=nose", "sim.cameras.left.mount"),
         ("sim.cameras.left.pos=[0,0,0]", "sim.cameras.left.pos"),  # an eye camera sits in the eye
+        ("sim.cameras.right.look_at=[1,0,0]", "sim.cameras.right.look_at"),  # and looks along the gaze
         ("sim.model_options.robot=7", "sim.model_options.robot"),
     ],
 )

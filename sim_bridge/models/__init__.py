@@ -94,10 +94,10 @@ def check_mount(robot_cfg: RobotConfig, camera: str, mount: CameraMount, mounts:
     where = f"robot {robot_cfg.name}"
     if mount.mount not in mounts:
         raise ConfigError(where, f"sim.cameras.{camera}.mount", f"one of {mounts}", mount.mount)
-    if not placed and (mount.pos is not None or mount.look_at is not None):
-        raise ConfigError(
-            where, f"sim.cameras.{camera}.pos", "no pos or look_at (the mount fixes the camera)", mount.pos
-        )
+    for key in ("pos", "look_at"):
+        if not placed and getattr(mount, key) is not None:
+            expected = "no pos or look_at (the mount fixes the camera)"
+            raise ConfigError(where, f"sim.cameras.{camera}.{key}", expected, getattr(mount, key))
 
 
 def fovy_deg(fy: float, height: int) -> float:

@@ -3,7 +3,8 @@ docs/adding-a-robot.md).
 
 Joints: `pan` turns the head about the vertical axis (> 0 looks left, so the scene moves right in the
 image), `tilt` about its horizontal axis (> 0 looks up, the scene moves down). Position actuators,
-kp 5 N m/rad, kv 0.3 N m s/rad, on light bodies with armature: a 20 deg step settles in about 0.3 s.
+kp 5 N m/rad, kv 0.3 N m s/rad, on light bodies with armature: a 20 deg step of the set point is
+within 0.5 deg in 0.27 s (1 deg overshoot).
 The camera sits on the tilting head (mount `head`, `sim.cameras.<name>.pos` in the head frame, default
 `LENS`) and looks along the head's forward axis (image right = the head's right, image up = its up).
 The marker is a sphere in the scene (`sim.model_options`, `Options`): fixed in the world at `target`,
