@@ -55,6 +55,29 @@ def _tanh(v: float) -> float:
     return e / (e + 2.0)
 
 
+# The two steps below are inlined into `_sgd` (numba IR), so that they compile there, unrolled, as if written out.
+@njit(inline="always", **_JIT)
+def _add_outer(w: np.ndarray, a: float, x: np.ndarray, y: np.ndarray, n_x: tuple, batch: tuple) -> None:
+    """`w[p, j] += a * sum_r x[r, p] y[r, j]` for the `len(n_x)` columns of `x`, every column of `y` and the
+    `len(batch)` rows: a layer's weight step from its inputs and output errors (sizes as in `_sgd`)."""
+    for p in range(len(n_x)):
+        for j in range(y.shape[1]):
+            acc = x[0, p] * y[0, j]
+            for r in range(1, len(batch)):
+                acc += x[r, p] * y[r, j]
+            w[p, j] += a * acc
+
+
+@njit(inline="always", **_JIT)
+def _add_sums(w: np.ndarray, a: float, y: np.ndarray, batch: tuple) -> None:
+    """`w[j] += a * sum_r y[r, j]` over the `len(batch)` rows: a layer's bias step."""
+    for j in range(y.shape[1]):
+        acc = y[0, j]
+        for r in range(1, len(batch)):
+            acc += y[r, j]
+        w[j] += a * acc
+
+
 @njit(**_JIT)
 def _sgd(
     w1: np.ndarray,
@@ -109,27 +132,10 @@ def _sgd(
                 for o in range(1, no):
                     acc += e[r, o] * w2[o, j]
                 dv[r, j] = acc * (one - h[r, j] * h[r, j])
-        for o in range(no):
-            for j in range(hd):
-                acc = e[0, o] * h[0, j]
-                for r in range(1, b):
-                    acc += e[r, o] * h[r, j]
-                w2[o, j] += a2 * acc
-            acc = e[0, o]
-            for r in range(1, b):
-                acc += e[r, o]
-            w2[o, hd] += a2 * acc
-        for q in range(ni):
-            for j in range(hd):
-                acc = xb[0, q] * dv[0, j]
-                for r in range(1, b):
-                    acc += xb[r, q] * dv[r, j]
-                w1[q, j] += a1 * acc
-        for j in range(hd):
-            acc = dv[0, j]
-            for r in range(1, b):
-                acc += dv[r, j]
-            w1[ni, j] += a1 * acc
+        _add_outer(w2, a2, e, h, n_out, batch)
+        _add_sums(w2[:, hd], a2, e, batch)
+        _add_outer(w1, a1, xb, dv, n_in, batch)
+        _add_sums(w1[ni], a1, dv, batch)
 
 
 class MLPBank(torch.nn.Module):
