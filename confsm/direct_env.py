@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from confsm.env import Transition
-from confsm.hal_env import CLIP_TOLERANCE_DEG
+from confsm.hal_env import past_limits
 from confsm.state_space import Distance, state_distance
 from confsm.vision import Detection, MarkerConfig, detect_marker
 from drivers.config import from_dict
@@ -207,8 +207,8 @@ class DirectEnvironment:
         u = np.asarray(u, dtype=float)
         s = self._last if self._last is not None else self.observe()
         q = self.joint_positions()
-        target = np.clip(q + u, self.low, self.high)
-        clipped = bool(np.any(np.abs(target - (q + u)) > CLIP_TOLERANCE_DEG))
+        target = q + u  # as asked: the robot's card axes stop a joint at its limit, as on the HAL
+        clipped = past_limits(target, self.low, self.high)
         t0 = self._move(target)
         s_next = self.state.read()
         self._last = s_next
@@ -217,7 +217,7 @@ class DirectEnvironment:
         return Transition(s=s, s_next=s_next, u_commanded=u, u_executed=done, clipped=clipped, time=t0)
 
     def move_to(self, q: np.ndarray) -> None:
-        self._move(np.clip(np.asarray(q, dtype=float), self.low, self.high))
+        self._move(np.asarray(q, dtype=float))
         self._last = None
 
     def close(self) -> None:

@@ -1,7 +1,7 @@
 """The learner's environment on the hardware interfaces: CAN motor control, Zenoh cameras, robot clock.
 
 A step is what a robot program does on James or iCub: read the encoders, send POSITION_MOVE
-targets clipped to the joint limits, wait for MOTION_DONE, wait out the step interval in the
+targets (the cards stop a joint at its limit), wait for MOTION_DONE, wait out the step interval in the
 robot's clock, then take the first frame captured after the motion ended and find the marker.
 Nothing here knows whether a simulator or a real robot answers.
 """
@@ -27,6 +27,11 @@ log = logging.getLogger(__name__)
 
 # Joint targets this close to a limit count as reached, not clipped (encoder quantisation).
 CLIP_TOLERANCE_DEG = 1e-6
+
+
+def past_limits(target: np.ndarray, low: np.ndarray, high: np.ndarray) -> bool:
+    """Whether any joint target lies beyond its limits (where the card stops it), by more than the tolerance."""
+    return bool(np.any((target < low - CLIP_TOLERANCE_DEG) | (target > high + CLIP_TOLERANCE_DEG)))
 
 
 # The wall-clock bounds on waiting for the robot live with the robot client (drivers/robot_client.py).
@@ -153,8 +158,8 @@ class HalEnvironment:
         u = np.asarray(u, dtype=float)
         s = self._last if self._last is not None else self.observe()
         q = self.joint_positions()
-        target = np.clip(q + u, self.low, self.high)
-        clipped = bool(np.any(np.abs(target - (q + u)) > CLIP_TOLERANCE_DEG))
+        target = q + u  # as asked: the card owns the limits and stops the joint there
+        clipped = past_limits(target, self.low, self.high)
         t0, t_done = self._move(target)
         try:
             u_executed = self.joint_positions() - q
@@ -174,7 +179,7 @@ class HalEnvironment:
         return tr
 
     def move_to(self, q: np.ndarray) -> None:
-        self._move(np.clip(np.asarray(q, dtype=float), self.low, self.high))
+        self._move(np.asarray(q, dtype=float))
         self._last = None
 
     def close(self) -> None:

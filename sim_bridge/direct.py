@@ -19,7 +19,9 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from typing import Any
 
 import numpy as np
 
@@ -49,7 +51,7 @@ class DirectRobot:
         self.ref_speed = {n: j.ref_speed for n, j in self.joint_cfg.items()}
         self.lock = threading.RLock()  # world time and axes; the scheduler holds it while advancing
 
-    def call(self, fn, *args):
+    def call(self, fn: Callable[..., Any], *args: Any) -> Any:
         """Run `fn(*args)` in the world thread and return its result."""
         return self._exec.submit(fn, *args).result()
 
@@ -64,6 +66,10 @@ class DirectRobot:
                 if n not in self.axes:
                     ax = _Axis(self.joint_cfg[n], self.world.joints[n])
                     ax.enter(p.ControlMode.POSITION, self.world.time)
+                    j = self.joint_cfg[n]
+                    lo, hi = p.limit_ticks(j.min, j.max, ax.tpd)  # as the host driver's open() sets them
+                    ax.set_limit(p.Cmd.SET_MIN_POSITION, lo, self.world.time)
+                    ax.set_limit(p.Cmd.SET_MAX_POSITION, hi, self.world.time)
                     self.axes[n] = ax
 
     def encoders(self, names: list[str]) -> np.ndarray:
@@ -77,8 +83,7 @@ class DirectRobot:
             now, end = self.world.time, self.world.time
             for n, deg in zip(names, target_deg, strict=True):
                 ax = self.axes[n]
-                ticks = min(max(float(round(deg * ax.tpd)), ax.lo), ax.hi)
-                ax.plan(now, ticks, move_speed_ticks(self.ref_speed[n], ax.tpd))
+                ax.move(now, float(round(deg * ax.tpd)), move_speed_ticks(self.ref_speed[n], ax.tpd))
                 end = max(end, now + ax.duration)
             return math.ceil((end - _EPS) / MS - 1e-6) * MS
 

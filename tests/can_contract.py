@@ -108,11 +108,12 @@ class MotionControlContract:
     def test_target_beyond_a_limit_stops_at_the_limit(self, mc, tol):
         mc.set_control_mode("position")
         hi = np.array([j.max for j in mc.joints])
-        sent = mc.position_move(hi + 20.0)
-        assert sent == pytest.approx(hi)  # clamped host-side
+        ends = mc.position_move(hi + 20.0)
+        assert ends == pytest.approx(hi)  # where the host expects the cards to stop them
+        assert mc.outside_limits == {j.name: 1 for j in mc.joints}  # reported, sent as asked
         mc.wait_motion_done(timeout=WAIT)
         assert fresh_encoders(mc, after=mc.clock.now()) == pytest.approx(hi, abs=tol)
-        # The card clamps too: a raw frame past the other limit, bypassing the host's clamp.
+        # The same past the other limit, in a raw frame from no MotionControl.
         j = mc.joints[0]
         speed = round(abs(200 * j.ticks_per_deg) / 10)
         mc.bus.send(

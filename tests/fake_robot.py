@@ -84,8 +84,10 @@ class FakeMotion:
         names = self._names(joints)
         targets = np.asarray(targets, dtype=float)
         self.moves.append((names, targets.copy()))
-        self._target = dict(zip(names, targets, strict=True))
-        return targets
+        limits = {j.name: (j.min, j.max) for j in self.joints}
+        ends = np.array([np.clip(t, *limits[n]) for n, t in zip(names, targets, strict=True)])  # as the cards stop them
+        self._target = dict(zip(names, ends, strict=True))
+        return ends
 
     def wait_motion_done(self, timeout: float = 10.0, poll: float = 0.005, joints=None) -> float:
         self.clock.t += MOTION_TIME

@@ -448,6 +448,40 @@ def test_rack_counts_send_failures_on_the_card():
     assert all(c.tx_errors > 0 and c.can_status & p.CanStatus.TX_OVERFLOW for c in rack.cards)
 
 
+class BatchingBus(FakeBus):
+    """A bus with `send_many` (as the Zenoh bus has): the rack must hand it each tick's frames in one call."""
+
+    def __init__(self, frames=(), fail_send=False):
+        super().__init__(frames, fail_send)
+        self.batches: list[list[can.Message]] = []
+
+    def send(self, msg, timeout=None):
+        raise AssertionError("the rack sent a frame by itself on a bus that batches")
+
+    def send_many(self, msgs):
+        if self.fail_send:
+            raise can.CanOperationError("bus full")
+        self.batches.append(list(msgs))
+        self.sent.extend(self.batches[-1])
+
+
+def test_rack_sends_each_ticks_frames_in_one_send_many_call():
+    bus = BatchingBus([p.encode_discovery(), p.encode_request(2, p.Cmd.GET_CONTROL_MODE)])
+    rack = CardRack(bus, cards_for(rack_joints()))
+    rack.tick(0.0)  # both cards answer discovery, one the query, then each card's POSITION and boot STATUS
+    assert len(bus.batches) == 1 and len(bus.batches[0]) == 7
+    assert rack.frames_sent == 7 and all(m.timestamp == 0.0 for m in bus.sent)
+    rack.tick(0.001)  # no broadcast due, nothing received: no call at all
+    assert len(bus.batches) == 1
+
+
+def test_rack_counts_a_failed_send_many_on_every_card_that_sent():
+    rack = CardRack(BatchingBus(fail_send=True), cards_for(rack_joints()))
+    rack.tick(0.0)
+    assert rack.frames_sent == 0
+    assert all(c.tx_errors == 1 and c.can_status & p.CanStatus.TX_OVERFLOW for c in rack.cards)
+
+
 def test_rack_rejects_two_cards_at_one_address():
     with pytest.raises(ValueError):
         CardRack(FakeBus(), cards_for(rack_joints()) + cards_for(rack_joints()[:1]))

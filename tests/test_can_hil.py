@@ -91,13 +91,52 @@ def test_position_moves_faster_than_80ms_warn_in_clock_time(virtual_rig):
             mc.position_move([2.0, 2.0, 2.0])
 
 
-def test_host_clamps_and_validates_targets(virtual_rig):
+def test_host_reports_and_validates_targets(virtual_rig):
     with MotionControl("arm", virtual_rig.joints, virtual_rig.bus) as mc:
         assert list(mc.position_move([-100.0, 100.0, 50.0])) == [-30.0, 45.0, 50.0]
-        with pytest.raises(ValueError):
+        assert mc.outside_limits == {"j0": 1, "j1": 1}
+        with pytest.raises(ValueError, match="arm: 3 finite targets"):
             mc.position_move([0.0, 0.0])
-        with pytest.raises(ValueError):
+        with pytest.raises(ValueError, match="arm: 3 finite targets"):
             mc.position_move([0.0, float("nan"), 0.0])
+        with pytest.raises(ValueError, match="32-bit tick range"):
+            mc.position_move([0.0, 0.0, 1e8])  # 1e10 ticks: no POSITION_MOVE field holds it
+        assert mc.outside_limits == {"j0": 1, "j1": 1}
+
+
+def test_one_clamp_on_the_card_the_host_sends_targets_as_asked(virtual_rig):
+    """The card owns the limits: the POSITION_MOVE on the bus carries the target beyond the limit, the
+    host counts it, and the joint stops at the limit (the board's SET_MAX_POSITION)."""
+    sniffer = can.Bus(interface="virtual", channel=virtual_rig.channel)
+    try:
+        with MotionControl("arm", virtual_rig.joints, virtual_rig.bus, reply_timeout=2.0) as mc:
+            mc.set_control_mode("position", joints=["j2"])
+            j2 = virtual_rig.joints[2]
+            assert mc.position_move([j2.max + 5.0], joints=["j2"]) == pytest.approx([j2.max])
+            assert mc.outside_limits == {"j2": 1}
+            done_at = mc.wait_motion_done(timeout=WAIT, joints=["j2"])
+            assert fresh_encoders(mc, after=done_at)[2] == pytest.approx(j2.max, abs=1 / j2.ticks_per_deg)
+        moves = []
+        while (m := sniffer.recv(0)) is not None:
+            if p.destination(m) == j2.board and p.decode_request(m).cmd == p.Cmd.POSITION_MOVE:
+                moves.append(p.decode_request(m))
+        # One move, or more if a resend was needed to confirm it: each as asked.
+        assert moves and {(r.joint, r.values["target"]) for r in moves} == {(j2.channel, round((j2.max + 5.0) * 100))}
+    finally:
+        sniffer.shutdown()
+
+
+def test_a_bus_shut_down_under_the_host_stops_its_notifier_with_one_error(caplog):
+    bus = can.Bus(interface="virtual", channel=f"hil-{uuid.uuid4().hex}")
+    mc = MotionControl("arm", CONTRACT_JOINTS, bus).open()
+    notifier = mc._reader.notifier
+    bus.shutdown()
+    deadline = time.monotonic() + WAIT
+    while not notifier.stopped:
+        assert time.monotonic() < deadline, "the notifier kept receiving from a shut-down bus"
+        time.sleep(0.01)
+    mc.close()
+    assert len([r for r in caplog.records if "CAN receiver stopped" in r.getMessage()]) == 1
 
 
 def test_subset_of_joints_by_name(virtual_rig):

@@ -50,6 +50,33 @@ def test_data0_carries_joint_bit_and_command():
     assert len(msg.data) == 7
 
 
+@given(st.sampled_from([0, 1]), st.sampled_from(list(p.Cmd)))
+def test_head_is_data0_and_splits_back(joint, cmd):
+    msg = p.encode_request(4, cmd, joint=joint, **dict.fromkeys(p.COMMANDS[cmd].request.names, 0))
+    assert msg.data[0] == p.head(joint, cmd) and p.split_head(msg.data[0]) == (joint, cmd)
+    assert p.decode_request(msg).head == msg.data[0]
+
+
+def test_head_rejects_a_third_channel():
+    with pytest.raises(p.ProtocolError, match="joint 2"):
+        p.head(2, p.Cmd.MOTION_DONE)
+
+
+def test_standard_frames_are_11_bit_non_error_frames():
+    assert p.standard(frame(p.MAX_ID, b""))
+    assert not p.standard(frame(0x005, b"", ext=True))
+    assert not p.standard(can.Message(arbitration_id=0x005, is_extended_id=False, is_error_frame=True))
+    assert not p.standard(can.Message(arbitration_id=p.MAX_ID + 1, is_extended_id=False, check=False))
+
+
+@pytest.mark.parametrize(
+    "lo, hi, tpd, ticks",
+    [(-60.0, 45.0, 11.375, (-682, 511)), (-60.0, 45.0, -11.375, (-511, 682)), (-10.0, 80.0, 100.0, (-1000, 8000))],
+)
+def test_limit_ticks_round_inwards(lo, hi, tpd, ticks):
+    assert p.limit_ticks(lo, hi, tpd) == ticks
+
+
 def test_reply_swaps_source_and_destination_and_echoes_data0():
     req = p.encode_request(9, p.Cmd.GET_ENCODER_POSITION, joint=1)
     rep = p.encode_reply(9, p.Cmd.GET_ENCODER_POSITION, joint=1, ticks=12345, speed=-3)

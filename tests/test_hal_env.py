@@ -115,7 +115,7 @@ def test_a_step_past_a_joint_limit_is_clipped_to_it():
     assert tr.clipped
     np.testing.assert_allclose(tr.u_commanded, [100.0, 50.0])
     np.testing.assert_allclose(tr.u_executed, [45.0, 30.0])
-    np.testing.assert_allclose(client.parts["right_arm"].moves[-1][1], [45.0, 0.0])
+    np.testing.assert_allclose(client.parts["right_arm"].moves[-1][1], [100.0, 20.0])  # sent as asked: the card clamps
     assert not env.step(np.array([0.0, 0.0])).clipped  # at the limit, not past it
 
 

@@ -68,10 +68,13 @@ class Rack:
         assert self.rack.error is None
 
 
-class Lossy:
-    """A host bus that loses the frames `drop_sent(msg)` / `drop_received(msg)` pick (deterministic)."""
+class Lossy(can.BusABC):
+    """A host bus that loses the frames `drop_sent(msg)` / `drop_received(msg)` pick (deterministic);
+    shutting it down shuts down the bus it wraps."""
 
     def __init__(self, bus: can.BusABC, drop_sent: Callable = None, drop_received: Callable = None):
+        super().__init__(channel=bus.channel_info)
+        self.channel_info = f"lossy {bus.channel_info}"
         self.bus, self.drop_sent, self.drop_received = bus, drop_sent, drop_received
         self.lost: Counter[str] = Counter()
 
@@ -81,12 +84,16 @@ class Lossy:
             return
         self.bus.send(msg, timeout)
 
-    def recv(self, timeout: float | None = None) -> can.Message | None:
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         msg = self.bus.recv(timeout)
         if msg is not None and self.drop_received and self.drop_received(msg):
             self.lost["received"] += 1
-            return None
-        return msg
+            return None, False
+        return msg, False
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self.bus.shutdown()
 
 
 def is_cmd(cmd: p.Cmd, channel: int | None = None, board: int | None = None, first: int | None = None) -> Callable:
@@ -161,7 +168,7 @@ def test_lost_position_move_is_sent_again_and_the_move_confirmed(rack, channel):
             assert [rack.truth(i) for i in range(3)] == pytest.approx(sent, abs=0.5)
             mc.set_control_mode("force_idle")
     finally:
-        bus.shutdown()
+        lossy.shutdown()
 
 
 def test_a_move_that_never_arrives_raises_motion_not_confirmed(rack, channel):
@@ -178,7 +185,7 @@ def test_a_move_that_never_arrives_raises_motion_not_confirmed(rack, channel):
             assert "sent 3 times" in e.value.reason
             mc.wait_motion_done(timeout=WAIT)  # reported once: a later wait has nothing to confirm
     finally:
-        bus.shutdown()
+        lossy.shutdown()
 
 
 def test_lost_mode_switch_is_sent_again(rack, channel):
@@ -192,7 +199,7 @@ def test_lost_mode_switch_is_sent_again(rack, channel):
             assert mc.control_modes() == [p.ControlMode.POSITION] * 3
             mc.set_control_mode("force_idle")
     finally:
-        bus.shutdown()
+        lossy.shutdown()
 
 
 def test_lost_reply_is_asked_again_with_backoff_in_robot_time(rack, channel):
@@ -208,7 +215,7 @@ def test_lost_reply_is_asked_again_with_backoff_in_robot_time(rack, channel):
             # Asked again after 0.05 robot s without a reply, then after 0.1 more (a lower bound: no race).
             assert mc.clock.now() - t0 >= 3 * mc.retry_after
     finally:
-        bus.shutdown()
+        lossy.shutdown()
 
 
 def _moves(mc: MotionControl, rack: Rack, n: int, seed: int) -> dict[str, int]:

@@ -11,7 +11,8 @@ Behaviour (the parts of real firmware this project needs):
 - POSITION_MOVE (position mode only; ignored otherwise) plans a minimum-jerk trajectory
   from the current reference state (position, velocity, acceleration stay continuous when a
   move interrupts another) to the target clamped to the limits, lasting distance / speed:
-  the commanded speed is the move's average speed (speed 0 = the joint's `ref_speed`);
+  the commanded speed is the move's average speed (speed 0 = the joint's `ref_speed`). The card owns
+  the limits: this is the one place a commanded target meets them (the host sends targets as asked);
 - VELOCITY_MOVE in velocity mode, ramped at `acc` and stopped at the limits;
 - SET_MIN/MAX_POSITION narrow the limits, never beyond the configured ones; the reference is
   clamped to the configured limits on every tick, so no frame can drive a joint past them;
@@ -94,7 +95,12 @@ class _Axis:
         return _sat(self.backend.read_position() * self.tpd, _INT32)
 
     def drive(self) -> None:
-        self.backend.set_desired_position(_clamp(self.ref / self.tpd, self.cfg.min, self.cfg.max))
+        self.backend.set_desired_position(self.ref / self.tpd)  # the reference is within the limits
+
+    def limited(self, ticks: float) -> float:
+        """`ticks` within the configured limits: the reference never leaves them (an interrupted
+        minimum-jerk move can overshoot its target)."""
+        return _clamp(ticks, self.cfg_lo, self.cfg_hi)
 
     def state(self, now: float) -> tuple[float, float, float]:
         """Reference position, velocity, acceleration at `now`."""
@@ -108,6 +114,11 @@ class _Axis:
         v = c1 + s * (2 * c2 + s * (3 * c3 + s * (4 * c4 + s * 5 * c5)))
         a = 2 * c2 + s * (6 * c3 + s * (12 * c4 + s * 20 * c5))
         return x, v, a
+
+    def move(self, now: float, target: float, speed: float) -> None:
+        """POSITION_MOVE to `target` (ticks) at `speed` (ticks/s): a target beyond the limits the host set
+        ends at the limit."""
+        self.plan(now, _clamp(target, self.lo, self.hi), speed)
 
     def plan(self, now: float, target: float, speed: float) -> None:
         """Minimum-jerk move from the reference state at `now` to rest at `target`."""
@@ -127,7 +138,7 @@ class _Axis:
 
     def hold(self, now: float) -> None:
         """Stop where the reference is now (STOP_TRAJECTORY)."""
-        self.ref = self.state(now)[0]
+        self.ref = self.limited(self.state(now)[0])
         self.moving = False
         self.vel = self.vel_target = 0.0
 
@@ -135,9 +146,9 @@ class _Axis:
         if mode in (p.ControlMode.POSITION, p.ControlMode.VELOCITY):
             if self.mode == p.ControlMode.IDLE:
                 # Take over from wherever the joint is: no jump of the set point.
-                self.ref = _clamp(self.encoder(), self.cfg_lo, self.cfg_hi)
+                self.ref = self.limited(self.encoder())
             else:
-                self.ref = self.state(now)[0]
+                self.ref = self.limited(self.state(now)[0])
         self.moving = False
         self.vel = self.vel_target = 0.0
         self.mode = mode
@@ -149,7 +160,7 @@ class _Axis:
                 if now - self.t0 >= self.duration - _EPS:
                     self.ref, self.moving = self.target, False
                 else:
-                    self.ref = _clamp(self.state(now)[0], self.cfg_lo, self.cfg_hi)
+                    self.ref = self.limited(self.state(now)[0])
             self.drive()
         elif self.mode == p.ControlMode.VELOCITY:
             dt = _clamp(now - (self.last_now if self.last_now is not None else now), 0.0, 10 * CONTROL_PERIOD)
@@ -159,10 +170,10 @@ class _Axis:
             else:
                 self.vel = self.vel_target
             ref = self.ref + self.vel * dt
-            if ref < self.lo or ref > self.hi:
+            if ref < self.lo or ref > self.hi:  # the soft limits lie within the configured ones
                 ref = _clamp(ref, self.lo, self.hi)
                 self.vel = 0.0
-            self.ref = _clamp(ref, self.cfg_lo, self.cfg_hi)
+            self.ref = ref
             self.drive()
         self.last_now = now
 
@@ -173,7 +184,7 @@ class _Axis:
 
     def set_limit(self, which: p.Cmd, ticks: int, now: float) -> bool:
         """Narrow (or restore within the configured range) one limit; False if it would cross the other."""
-        t = _clamp(float(ticks), self.cfg_lo, self.cfg_hi)
+        t = self.limited(float(ticks))
         lo, hi = (t, self.hi) if which == p.Cmd.SET_MIN_POSITION else (self.lo, t)
         if lo > hi:
             return False
@@ -181,7 +192,7 @@ class _Axis:
         if self.mode == p.ControlMode.POSITION:
             goal = self.target if self.moving else self.ref
             if not lo <= goal <= hi:
-                self.plan(now, _clamp(goal, lo, hi), self.speed)
+                self.move(now, goal, self.speed)
         return True
 
 
@@ -261,7 +272,7 @@ class MotorCard:
         if dst is None or (dst != self.address and dst != p.BROADCAST):
             return []
         try:
-            cls = msg.arbitration_id >> 8
+            cls = p.parse_id(msg.arbitration_id)[0]
             if cls == p.MsgClass.BOOTLOADER:
                 return [p.encode_discovery_reply(self.info, dst=p.decode_discovery(msg))]
             if cls != p.MsgClass.POLLING_MC:
@@ -314,7 +325,7 @@ class MotorCard:
         if speed > ax.max_speed:
             self.guards["speed_capped"] += 1
             speed = ax.max_speed
-        ax.plan(now, _clamp(float(req.values["target"]), ax.lo, ax.hi), speed)
+        ax.move(now, float(req.values["target"]), speed)
         return None
 
     def _velocity_move(self, ax: _Axis, req: p.Polling, now: float) -> None:

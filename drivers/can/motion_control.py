@@ -10,7 +10,7 @@ IEncoders / IControlMode on a `CanBusMotionControl` device:
         mc.wait_motion_done(timeout=5.0)
         deg, stamps = mc.encoders()
 
-A receiver thread (one per bus, shared by the parts on it) keeps the latest POSITION
+A `can.Notifier` (one per bus, shared by the parts on it) keeps the latest POSITION
 broadcast of every joint with the robot time the board stamped it with, the latest STATUS of
 every board, and the replies to queries. The host stamps what it sends with `clock.now()`.
 Every wait goes through `clock` (`drivers.clock.RobotTime`: robot time from a simulator, in
@@ -123,64 +123,60 @@ class BoardStatus:
 Joints = Iterable[int | str] | None
 
 
-class _BusReader:
-    """One receiving thread per bus, shared by every MotionControl on it: each frame goes to all.
+class _BusListener(can.Listener):
+    """The one `can.Notifier` of a bus and its listener, shared by every MotionControl on the bus: each frame
+    goes to all.
 
-    Several parts of one robot share one bus node (one per process, as on a real CAN segment);
-    two threads calling `recv` on one bus would each get only some of the frames. Once every
-    listener has taken a frame from a board, the clocks of the parts count it (the lockstep barrier).
+    Several parts of one robot share one bus node (one per process, as on a real CAN segment); two
+    receivers calling `recv` on one bus would each get only some of the frames. Once every part has taken
+    a frame from a board, the clocks of the parts count it (the lockstep barrier).
     """
 
     _lock = threading.Lock()
-    _readers: dict[int, _BusReader] = {}
+    _by_bus: dict[int, _BusListener] = {}
 
     def __init__(self, bus: can.BusABC):
         self.bus = bus
         self.listeners: list[Callable[[can.Message], None]] = []
         self.clocks: list[RobotTime] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="MotionControl-rx", daemon=True)
+        self.notifier = can.Notifier(bus, [self], timeout=0.05)
 
     @classmethod
-    def attach(cls, bus: can.BusABC, listener: Callable[[can.Message], None], clock: RobotTime) -> _BusReader:
+    def attach(cls, bus: can.BusABC, listener: Callable[[can.Message], None], clock: RobotTime) -> _BusListener:
         with cls._lock:
-            reader = cls._readers.get(id(bus))
-            if reader is None or not reader._thread.is_alive():  # none yet, or its bus failed
-                reader = cls._readers[id(bus)] = _BusReader(bus)
-                reader._thread.start()
-            reader.listeners = [*reader.listeners, listener]  # copy on write: the thread iterates unlocked
-            if all(c is not clock for c in reader.clocks):
+            shared = cls._by_bus.get(id(bus))
+            if shared is None or shared.notifier.stopped:  # none yet, or its bus failed
+                shared = cls._by_bus[id(bus)] = _BusListener(bus)
+            shared.listeners = [*shared.listeners, listener]  # copy on write: the notifier iterates unlocked
+            if all(c is not clock for c in shared.clocks):
                 clock.track(can=True)
-                reader.clocks = [*reader.clocks, clock]
-            return reader
+                shared.clocks = [*shared.clocks, clock]
+            return shared
 
     def detach(self, listener: Callable[[can.Message], None]) -> None:
         with self._lock:
             self.listeners = [x for x in self.listeners if x != listener]
             if self.listeners:
                 return
-            del self._readers[id(self.bus)]
-            self._stop.set()
-        if threading.current_thread() is not self._thread:
-            self._thread.join(5.0)
+            if self._by_bus.get(id(self.bus)) is self:
+                del self._by_bus[id(self.bus)]
+        self.notifier.stop(5.0)
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
+    def on_message_received(self, msg: can.Message) -> None:
+        for listener in self.listeners:
             try:
-                msg = self.bus.recv(0.05)
-            except (can.CanError, ValueError, OSError) as e:  # the bus was shut down under us
-                if not self._stop.is_set():
-                    log.error("CAN receiver stopped: %s", e)
-                return
-            if msg is not None:
-                for listener in self.listeners:
-                    try:
-                        listener(msg)
-                    except Exception:  # one part's bug must not deafen the others
-                        log.exception("CAN listener failed on %s", msg)
-                if p.from_board(msg):
-                    for clock in self.clocks:
-                        clock.count(received=1)
+                listener(msg)
+            except Exception:  # one part's bug must not deafen the others
+                log.exception("CAN listener failed on %s", msg)
+        if p.from_board(msg):
+            for clock in self.clocks:
+                clock.count(received=1)
+
+    def on_error(self, exc: Exception) -> None:
+        """The bus was shut down under us: stop receiving (the next attach on this bus starts afresh)."""
+        if not self.notifier.stopped:
+            log.error("CAN receiver stopped: %s", exc)
+        self.notifier.stop(0.0)  # from the receiving thread itself: do not wait for it
 
 
 class MotionControl:
@@ -220,7 +216,9 @@ class MotionControl:
         self._max = np.array([j.max for j in self.joints])
         self.ref_speeds = np.array([j.ref_speed for j in self.joints])
         self.tolerance = np.array([j.tolerance for j in self.joints])
-        self._targets = np.full(n, np.nan)  # of the latest POSITION_MOVE, deg (NaN: no move to confirm)
+        self._sent = np.full(n, np.nan)  # the latest POSITION_MOVE targets as asked, deg
+        self._targets = np.full(n, np.nan)  # where they stop the joints, deg (NaN: no move to confirm)
+        self.outside_limits: Counter[str] = Counter()  # POSITION_MOVE targets beyond the joint's limits, by joint
         self._rate: dict[int, list[float]] = {}  # board -> stamps of its recent POSITION broadcasts
         self._last_bcast: dict[int, tuple[float, int, int]] = {}
         self.address_conflicts: Counter[int] = Counter()  # board -> times two senders were seen
@@ -235,7 +233,7 @@ class MotionControl:
         self._found: dict[int, p.BoardInfo] = {}
         self.rx_errors: Counter[str] = Counter()  # malformed frames the host received, by kind
         self._cond = threading.Condition()
-        self._reader: _BusReader | None = None
+        self._reader: _BusListener | None = None
         self._opened_at = 0.0  # robot time
 
     # ------------------------------------------------------------ life cycle
@@ -249,13 +247,12 @@ class MotionControl:
             self._rate.clear()
             self._last_bcast.clear()
             self.address_conflicts.clear()
-        self._reader = _BusReader.attach(self.bus, self._on_message, self.clock)
+        self._reader = _BusListener.attach(self.bus, self._on_message, self.clock)
         try:
             for i, j in enumerate(self.joints):
-                a, b = j.min * j.ticks_per_deg, j.max * j.ticks_per_deg
-                # Round inwards so the board's limits never exceed the configured ones.
-                self._send(i, p.Cmd.SET_MIN_POSITION, ticks=math.ceil(min(a, b)))
-                self._send(i, p.Cmd.SET_MAX_POSITION, ticks=math.floor(max(a, b)))
+                lo, hi = p.limit_ticks(j.min, j.max, j.ticks_per_deg)
+                self._send(i, p.Cmd.SET_MIN_POSITION, ticks=lo)
+                self._send(i, p.Cmd.SET_MAX_POSITION, ticks=hi)
             # Broadcasts back on, whatever a previous user (or a storm of bad frames) turned off.
             self.set_broadcast_policy([p.Periodic.POSITION, p.Periodic.STATUS])
         except MotionControlError:
@@ -278,7 +275,7 @@ class MotionControl:
     # ------------------------------------------------------------ receiving
 
     def _on_message(self, msg: can.Message) -> None:
-        if msg.is_extended_id or msg.is_error_frame or msg.arbitration_id > 0x7FF:
+        if not p.standard(msg):
             return
         cls, src, low = p.parse_id(msg.arbitration_id)
         try:
@@ -290,7 +287,7 @@ class MotionControl:
                 return
             if cls == p.MsgClass.POLLING_MC and low == p.HOST:
                 rep = p.decode_reply(msg)
-                key = (rep.src, msg.data[0])
+                key = (rep.src, rep.head)
                 with self._cond:
                     self._replies[key] = (self._replies.get(key, (0, None))[0] + 1, rep)
             elif cls == p.MsgClass.BOOTLOADER and low == p.HOST:
@@ -381,13 +378,18 @@ class MotionControl:
         j = self.joints[i]
         self._send_frame(j.name, p.encode_request(j.board, cmd, j.channel, **values))
 
+    def _reply_key(self, i: int, cmd: p.Cmd) -> tuple[int, int]:
+        """Where the replies to joint `i`'s `cmd` queries are counted: (board, data[0] of the reply)."""
+        j = self.joints[i]
+        return j.board, p.head(j.channel, cmd)
+
     def _query(self, idx: list[int], cmd: p.Cmd) -> list[dict[str, int]]:
         """Send one query per joint, then wait for all replies (pipelined: one round trip in all).
 
         A reply that does not come within `retry_after` robot seconds (doubling each time) is asked
         for again, `retries` times; all within `reply_timeout` wall seconds.
         """
-        keys = [(self.joints[i].board, (self.joints[i].channel << 7) | cmd) for i in idx]
+        keys = [self._reply_key(i, cmd) for i in idx]
         with self._cond:
             seen = [self._replies.get(k, (0, None))[0] for k in keys]
 
@@ -530,13 +532,26 @@ class MotionControl:
         self.ref_speeds[idx] = speeds
 
     def position_move(self, targets: Sequence[float], joints: Joints = None) -> np.ndarray:
-        """Move to `targets` (deg), clamped to the limits; returns the clamped targets sent."""
+        """Move to `targets` (deg); returns where the joints will stop: the target, or the limit it lies beyond.
+
+        The boards own the limits (open() sends them): a target goes out as asked and its board stops the
+        joint at the limit. The host counts such targets in `outside_limits` (by joint) and confirms the
+        move at the limit.
+        """
         idx = self._indices(joints)
         targets = np.asarray(targets, dtype=float)
-        if targets.shape != (len(idx),) or not np.all(np.isfinite(targets)):
-            raise ValueError(f"{self.part}: {len(idx)} finite targets, got {targets}")
+        if (
+            targets.shape != (len(idx),)
+            or not np.all(np.isfinite(targets))
+            or not np.all(np.abs(targets * self._tpd[idx]) < 2**31)
+        ):
+            raise ValueError(f"{self.part}: {len(idx)} finite targets within the 32-bit tick range, got {targets}")
         self._check_faults(idx)
-        clamped = np.clip(targets, self._min[idx], self._max[idx])
+        lo, hi = self._min[idx], self._max[idx]
+        for i, outside in zip(idx, (targets < lo) | (targets > hi), strict=True):
+            if outside:
+                self.outside_limits[self.joints[i].name] += 1
+        ends = np.clip(targets, lo, hi)  # where the board will stop the joint, not what is sent
         now = self.clock.now()
         since = now - self._last_move[idx]
         fast = [self.joints[i].name for i, dt in zip(idx, since, strict=True) if dt < MIN_COMMAND_INTERVAL]
@@ -548,15 +563,16 @@ class MotionControl:
                 stacklevel=2,
             )
         self._last_move[idx] = now
-        self._targets[idx] = clamped
+        self._sent[idx] = targets
+        self._targets[idx] = ends
         self._send_moves(idx)
-        return clamped
+        return ends
 
     def _send_moves(self, idx: list[int]) -> None:
         for i in idx:
             j = self.joints[i]
             speed = min(max(1, round(abs(self.ref_speeds[i] * j.ticks_per_deg) / 10)), 2**15 - 1)
-            self._send(i, p.Cmd.POSITION_MOVE, target=round(self._targets[i] * j.ticks_per_deg), speed=speed)
+            self._send(i, p.Cmd.POSITION_MOVE, target=round(self._sent[i] * j.ticks_per_deg), speed=speed)
 
     def velocity_move(self, speeds: Sequence[float], joints: Joints = None, acc: float = 0.0) -> None:
         """In velocity mode: run at `speeds` (deg/s), reached at `acc` deg/s^2 (0: at once); stops at the limits."""
@@ -596,7 +612,7 @@ class MotionControl:
         idx = self._indices(joints)
         deadline = time.monotonic() + timeout
         resends = 0
-        keys = [(self.joints[i].board, (self.joints[i].channel << 7) | p.Cmd.MOTION_DONE) for i in idx]
+        keys = [self._reply_key(i, p.Cmd.MOTION_DONE) for i in idx]
         asked: list[int] | None = None  # reply counts before the MOTION_DONE queries sent ahead of a sleep
         while True:
             pending = None

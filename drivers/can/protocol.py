@@ -17,6 +17,7 @@ the board type code, VELOCITY_MOVE units) this module fixes one and says so belo
 
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
@@ -25,6 +26,7 @@ import can
 
 HOST = 0
 BROADCAST = 0xF
+MAX_ID = 0x7FF  # 11-bit identifiers
 BOARD_ADDRESSES = range(1, 15)
 JOINT_BIT = 0x80
 CMD_MASK = 0x7F
@@ -125,6 +127,13 @@ class BoardType(IntEnum):
     """Board type byte in discovery and firmware replies (this emulation only emulates MC4)."""
 
     MC4 = 0x03
+
+
+def limit_ticks(min_deg: float, max_deg: float, ticks_per_deg: float) -> tuple[int, int]:
+    """SET_MIN_POSITION and SET_MAX_POSITION ticks for a joint's limits in degrees: rounded inwards, so the
+    board's limits never exceed the configured ones (a reversed encoder swaps the ends)."""
+    a, b = min_deg * ticks_per_deg, max_deg * ticks_per_deg
+    return math.ceil(min(a, b)), math.floor(max(a, b))
 
 
 def policy_bit(msg_type: Periodic) -> int:
@@ -265,25 +274,27 @@ def make_id(cls: int, src: int, dst: int) -> int:
 
 def parse_id(arbitration_id: int) -> tuple[int, int, int]:
     """(class, source, destination-or-type) of an 11-bit ID."""
-    if not 0 <= arbitration_id <= 0x7FF:
+    if not 0 <= arbitration_id <= MAX_ID:
         raise ProtocolError("bad_id", f"id {arbitration_id:#x} is not an 11-bit identifier")
     return arbitration_id >> 8, (arbitration_id >> 4) & 0xF, arbitration_id & 0xF
 
 
+def standard(msg: can.Message) -> bool:
+    """Whether a frame has an 11-bit ID this protocol can parse (not extended, not an error frame)."""
+    return not (msg.is_extended_id or msg.is_error_frame) and 0 <= msg.arbitration_id <= MAX_ID
+
+
 def destination(msg: can.Message) -> int | None:
     """The board a frame is addressed to (BROADCAST for all), or None for frames no board receives."""
-    if msg.is_extended_id or msg.is_error_frame or msg.arbitration_id > 0x7FF:
+    if not standard(msg):
         return None
-    if (msg.arbitration_id >> 8) not in POLLING_CLASSES:
-        return None
-    return msg.arbitration_id & 0xF
+    cls, _, dst = parse_id(msg.arbitration_id)
+    return dst if cls in POLLING_CLASSES else None
 
 
 def from_board(msg: can.Message) -> bool:
     """Whether a standard frame was sent by a board (any source but the host)."""
-    if msg.is_extended_id or msg.is_error_frame or msg.arbitration_id > 0x7FF:
-        return False
-    return (msg.arbitration_id >> 4) & 0xF != HOST
+    return standard(msg) and parse_id(msg.arbitration_id)[1] != HOST
 
 
 def _message(cls: int, src: int, dst: int, data: bytes) -> can.Message:
@@ -313,17 +324,28 @@ class Polling:
     cmd: Cmd
     values: dict[str, int]
 
+    @property
+    def head(self) -> int:
+        """data[0] of the frame (a reply echoes its request's)."""
+        return head(self.joint, self.cmd)
 
-def _head(joint: int, cmd: Cmd) -> bytes:
+
+def head(joint: int, cmd: Cmd) -> int:
+    """data[0] of a polling frame: the board channel in the top bit, the command code below."""
     if joint not in (0, 1):
         raise ProtocolError("bad_joint", f"joint {joint} (boards have channels 0 and 1)")
-    return bytes(((joint << 7) | cmd,))
+    return (joint << 7) | cmd
+
+
+def split_head(byte: int) -> tuple[int, int]:
+    """(channel, command code) of a polling frame's data[0]."""
+    return byte >> 7, byte & CMD_MASK
 
 
 def encode_request(dst: int, cmd: Cmd, joint: int = 0, src: int = HOST, **values: int) -> can.Message:
     """A polling command to board `dst`, e.g. `encode_request(3, Cmd.POSITION_MOVE, 1, target=900, speed=50)`."""
     cmd = Cmd(cmd)
-    data = COMMANDS[cmd].request.pack(_head(joint, cmd), values)
+    data = COMMANDS[cmd].request.pack(bytes((head(joint, cmd),)), values)
     return _message(MsgClass.POLLING_MC, src, dst, data)
 
 
@@ -333,7 +355,7 @@ def encode_reply(src: int, cmd: Cmd, joint: int = 0, dst: int = HOST, **values: 
     layout = COMMANDS[cmd].reply
     if layout is None:
         raise ProtocolError("no_reply", f"{cmd.name} has no reply")
-    return _message(MsgClass.POLLING_MC, src, dst, layout.pack(_head(joint, cmd), values))
+    return _message(MsgClass.POLLING_MC, src, dst, layout.pack(bytes((head(joint, cmd),)), values))
 
 
 def _decode_polling(msg: can.Message, reply: bool) -> Polling:
@@ -343,7 +365,7 @@ def _decode_polling(msg: can.Message, reply: bool) -> Polling:
     data = msg.data
     if len(data) < 1:
         raise ProtocolError("bad_length", "empty polling frame")
-    code = data[0] & CMD_MASK
+    joint, code = split_head(data[0])
     if code in DEPRECATED_CODES:
         raise ProtocolError("deprecated_command", f"deprecated command code {code}")
     try:
@@ -353,7 +375,7 @@ def _decode_polling(msg: can.Message, reply: bool) -> Polling:
     layout = COMMANDS[cmd].reply if reply else COMMANDS[cmd].request
     if layout is None:
         raise ProtocolError("unexpected_reply", f"{cmd.name} has no reply")
-    return Polling(src, dst, data[0] >> 7, cmd, layout.unpack(data))
+    return Polling(src, dst, joint, cmd, layout.unpack(data))
 
 
 def decode_request(msg: can.Message) -> Polling:

@@ -2,7 +2,7 @@
 
 `CardRack` routes received frames to the cards (`drivers.can.card.MotorCard`), ticks their 1 ms control
 loop (in robot time from a simulator's world loop, or in wall time on its own thread) and sends what they
-emit, stamped with robot time.
+emit, stamped with robot time: each tick's frames in one `send_many` call where the bus has it (Zenoh).
 """
 
 from __future__ import annotations
@@ -71,6 +71,7 @@ class CardRack:
         self._index = {id(c): i for i, c in enumerate(self.cards)}
         self._rx_empty = rx_empty(bus)
         self._send_one = handing_sender(bus)
+        self._send_many: Callable[[list[can.Message]], None] | None = getattr(bus, "send_many", None)
         self.frames_received = 0
         self.frames_sent = 0
         self._by_address: dict[int, MotorCard] = {}
@@ -144,11 +145,25 @@ class CardRack:
         return out
 
     def _send(self, out: list[tuple[MotorCard, can.Message]], now: float) -> None:
+        """Send one tick's frames: in one `send_many` call where the bus batches, else frame by frame."""
+        if not out:
+            return
         stamp = self.epoch + now
-        for card, msg in out:
+        for _, msg in out:
             msg.timestamp = stamp
+        if self._send_many is not None:
             try:
-                (self._send_one or self.bus.send)(msg)
+                self._send_many([msg for _, msg in out])
+            except can.CanError:  # which frames went before the failure is not known: every sender notes it
+                for card in {id(c): c for c, _ in out}.values():
+                    card.note_tx_error()
+            else:
+                self.frames_sent += len(out)
+            return
+        send = self._send_one or self.bus.send
+        for card, msg in out:
+            try:
+                send(msg)
             except can.CanError:
                 card.note_tx_error()
             else:
