@@ -16,7 +16,7 @@ from sim_bridge.models import HIDDEN_FROM_EYES
 from sim_bridge.world import MS, World
 
 ROOT = Path(__file__).resolve().parents[1]
-ROBOTS = {name: ROOT / "configs" / "robots" / f"{name}.yaml" for name in ("james", "icub")}
+ROBOTS = {name: ROOT / "configs" / "robots" / f"{name}.yaml" for name in ("james", "icub", "pantilt")}
 
 
 @pytest.fixture(scope="module")
