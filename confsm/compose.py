@@ -251,10 +251,14 @@ def open_robot(
         "wait": "waiting for it to return (on_robot_lost: wait)",
     }[exp.on_robot_lost]
     watch = RobotWatch(session, robot.name, then, where=", ".join(zenoh_cfg.connect))
-    stack.callback(watch.close)
     if embedded:
-        driver = start_robot_side(robot, session=session)
+        try:
+            driver = start_robot_side(robot, session=session)
+        except BaseException:
+            watch.close()
+            raise
         stack.callback(driver.stop)
+    stack.callback(watch.close)  # unwound before the embedded robot side stops: its end is not a loss
     timeouts = ClientTimeouts()
     watch.find(None if exp.on_robot_lost == "wait" else timeouts.connect)
     client = RobotClient(robot, session=session, timeouts=timeouts)
