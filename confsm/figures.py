@@ -113,7 +113,8 @@ def task_lines(metrics: list[dict], task: str) -> list[tuple[int, dict]]:
 
 
 def _s_space(series: list[tuple[str, list[dict], str]], path: Path) -> Path:
-    fig, ax = plt.subplots(figsize=(5, 3.2))
+    """Fig. 5 right; with several runs, their legend right of the bars, where it hides none."""
+    fig, ax = plt.subplots(figsize=(5 + 1.6 * (len(series) > 1), 3.2), layout="constrained")
     width = 0.8 / max(len(series), 1)
     for i, (label, metrics, task) in enumerate(series):
         lines = [(e, t) for e, t in task_lines(metrics, task) if e > 0]
@@ -124,8 +125,7 @@ def _s_space(series: list[tuple[str, list[dict], str]], path: Path) -> Path:
     ax.set_ylabel("S-space steps")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     if len(series) > 1:
-        ax.legend(fontsize=8)
-    fig.tight_layout()
+        fig.legend(loc="outside right upper", fontsize=8)
     return save(fig, path)
 
 
