@@ -184,7 +184,7 @@ def test_bad_experiment_config_names_file_field_and_expectation(override, field,
 
 
 def test_paper_values_are_the_defaults():
-    cfg = load_experiment(ROOT / "configs/experiments/james_active.yaml")
+    cfg = load_experiment(ROOT / "configs/experiments/james_literal.yaml")  # the paper's rule, as written
     t = cfg.tasks["reach"]
     assert (cfg.epochs, cfg.steps_per_epoch, cfg.iterations, cfg.dt) == (20, 30, 10000, 1.0)
     assert (t.network.hidden, t.network.eta, t.network.tau, t.network.init_range) == (100, 0.05, 1.0, 1.0)
