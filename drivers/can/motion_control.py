@@ -139,7 +139,8 @@ class _BusListener(can.Listener):
         self.bus = bus
         self.listeners: list[Callable[[can.Message], None]] = []
         self.clocks: list[RobotTime] = []
-        self.notifier = can.Notifier(bus, [self], timeout=0.05)
+        self.notifier = can.Notifier(bus, [], timeout=0.05)
+        self.notifier.add_listener(self)  # once `notifier` is set: on_error uses it
 
     @classmethod
     def attach(cls, bus: can.BusABC, listener: Callable[[can.Message], None], clock: RobotTime) -> _BusListener:
