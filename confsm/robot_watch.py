@@ -50,6 +50,7 @@ class RobotWatch:
         self.message = ""
         self._main: int | None = None
         self._old_handler: Any = None
+        self._kill_lock = threading.Lock()  # no interrupt once close() gave SIGUSR1 its old handler back
         if threading.current_thread() is threading.main_thread():
             self._main = threading.get_ident()
             self._old_handler = signal.signal(signal.SIGUSR1, self._interrupted)
@@ -79,8 +80,9 @@ class RobotWatch:
         )
         self.lost.set()
         self.say(self.message)
-        if self._main is not None:
-            signal.pthread_kill(self._main, signal.SIGUSR1)  # wakes a wait in robot time that would never end
+        with self._kill_lock:
+            if self._main is not None:
+                signal.pthread_kill(self._main, signal.SIGUSR1)  # wakes a wait in robot time that would never end
 
     def _interrupted(self, signum: int, frame: FrameType | None) -> None:
         self.check()
@@ -91,7 +93,8 @@ class RobotWatch:
             raise RobotLost(self.message, said=True)
 
     def close(self) -> None:
+        with self._kill_lock:
+            main, self._main = self._main, None
         self._watcher.close()
-        if self._main is not None:
+        if main is not None:
             signal.signal(signal.SIGUSR1, self._old_handler)
-            self._main = None

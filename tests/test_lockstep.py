@@ -124,7 +124,8 @@ def _as_participant(clock: Clock, fn) -> None:
 def samples(run: Path) -> list[tuple]:
     con = sqlite3.connect(f"file:{run / 'samples.sqlite'}?mode=ro", uri=True)
     try:
-        cols = [r[1] for r in con.execute("PRAGMA table_info(samples)") if r[1] != "id"]
+        # every column but the row id and the robot instance (each run has its own simulator)
+        cols = [r[1] for r in con.execute("PRAGMA table_info(samples)") if r[1] not in ("id", "robot")]
         return con.execute(f"SELECT {', '.join(cols)} FROM samples ORDER BY task, epoch, step").fetchall()
     finally:
         con.close()
