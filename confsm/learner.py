@@ -22,13 +22,14 @@ import logging
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 
 from confsm.baselines import BASELINE_MODES, NearestNeighbourModel, NNBaseline
 from confsm.confidence import ConfidenceMap, GlobalConfidence, normalised
 from confsm.config import NetworkConfig, TaskConfig
 from confsm.env import Environment, Transition
 from confsm.exploration import Choice, Explorer
-from confsm.mlp import MLPBank, Scaler, SensorimotorModels, fit_with_retries
+from confsm.mlp import Bounds, MLPBank, Scaler, SensorimotorModels, fit_with_retries, model_scalers
 from confsm.state_space import command_box, s_space_command
 from confsm.store import StepRecord
 
@@ -42,24 +43,12 @@ class ContextModels:
     without it they use `q_now`, the posture the learner last saw (so that the two-argument callers,
     the explorer and the held-out evaluator, keep working)."""
 
-    def __init__(
-        self,
-        state_low: np.ndarray,
-        state_high: np.ndarray,
-        motor_low: np.ndarray,
-        motor_high: np.ndarray,
-        joint_low: np.ndarray,
-        joint_high: np.ndarray,
-        net: NetworkConfig,
-        seed: int = 0,
-    ):
-        state_low, state_high = np.asarray(state_low, float), np.asarray(state_high, float)
-        half = net.ds_fraction * (state_high - state_low)
-        self.s, self.u, self.ds = Scaler(state_low, state_high), Scaler(motor_low, motor_high), Scaler(-half, half)
-        self.q = Scaler(joint_low, joint_high)
-        ns, nm, nq = len(state_low), len(motor_low), len(joint_low)
+    def __init__(self, state: Bounds, motor: Bounds, joints: Bounds, net: NetworkConfig, seed: int = 0):
+        self.s, self.u, self.ds = model_scalers(state, motor, net)
+        self.q = Scaler(*joints)
+        ns, nm, nq = len(state[0]), len(motor[0]), len(joints[0])
         self.net = net
-        self.q_now = (np.asarray(joint_low, float) + np.asarray(joint_high, float)) / 2
+        self.q_now = (np.asarray(joints[0], float) + np.asarray(joints[1], float)) / 2
         self.bank = MLPBank([ns + nq + nm, ns + nq + ns], [ns, nm], net.hidden, net.tau, net.init_range, seed)
 
     def _x(self, s: np.ndarray, q: np.ndarray | None, b: np.ndarray, sb: Scaler) -> torch.Tensor:
@@ -107,8 +96,8 @@ class LocalLinearModels:
         self,
         motor_low: np.ndarray,
         motor_high: np.ndarray,
-        joint_low: np.ndarray,
-        joint_high: np.ndarray,
+        joint_low: ArrayLike,
+        joint_high: ArrayLike,
         net: NetworkConfig,
     ):
         self.u_low, self.u_high = np.asarray(motor_low, float), np.asarray(motor_high, float)
@@ -191,7 +180,8 @@ class TaskLearner:
         if self.context and cfg.network.kind == "local_linear":
             self.models = LocalLinearModels(u_low, u_high, cfg.joint_low, cfg.joint_high, cfg.network)
         elif self.context:
-            self.models = ContextModels(low, high, u_low, u_high, cfg.joint_low, cfg.joint_high, cfg.network, net_seed)
+            joints = (cfg.joint_low, cfg.joint_high)
+            self.models = ContextModels((low, high), (u_low, u_high), joints, cfg.network, net_seed)
         else:
             self.models = SensorimotorModels(low, high, u_low, u_high, cfg.network, net_seed)
         grid = cfg.confidence.grid

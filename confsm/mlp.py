@@ -20,6 +20,7 @@ import math
 import numpy as np
 import torch
 from numba import njit
+from numpy.typing import ArrayLike
 
 from confsm.config import NetworkConfig
 
@@ -245,6 +246,14 @@ class Scaler:
 
 
 PHI, PSI = 0, 1
+Bounds = tuple[ArrayLike, ArrayLike]  # (low, high), one value per dimension
+
+
+def model_scalers(state: Bounds, motor: Bounds, net: NetworkConfig) -> tuple[Scaler, Scaler, Scaler]:
+    """The scalers of s (the state range), u (the command box) and ds (+-`net.ds_fraction` of the state span)."""
+    state_low, state_high = np.asarray(state[0], float), np.asarray(state[1], float)
+    half = net.ds_fraction * (state_high - state_low)
+    return Scaler(state_low, state_high), Scaler(*motor), Scaler(-half, half)
 
 
 class SensorimotorModels:
@@ -263,9 +272,7 @@ class SensorimotorModels:
         net: NetworkConfig,
         seed: int = 0,
     ):
-        state_low, state_high = np.asarray(state_low, float), np.asarray(state_high, float)
-        half = net.ds_fraction * (state_high - state_low)
-        self.s, self.u, self.ds = Scaler(state_low, state_high), Scaler(motor_low, motor_high), Scaler(-half, half)
+        self.s, self.u, self.ds = model_scalers((state_low, state_high), (motor_low, motor_high), net)
         ns, nm = len(state_low), len(motor_low)
         self.net = net
         self.bank = MLPBank([ns + nm, 2 * ns], [ns, nm], net.hidden, net.tau, net.init_range, seed)
