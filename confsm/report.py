@@ -122,6 +122,14 @@ def _setup_view(ax: plt.Axes, view: tuple[int, int, str, list[float]]) -> None:
 
 
 # --- figures ----------------------------------------------------------------------------------
+def _save_trials(fig: Figure, axes: np.ndarray, title: str, path: Path) -> Path:
+    """A trials figure (Fig. 6, 7) finished: the legend in its first view, the title, the file."""
+    axes[0, 0].legend(fontsize=7, loc="best")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return save(fig, path)
+
+
 def fig_prediction(run: Run, task: str, path: Path, trials: int = 12) -> Path | None:
     """Fig. 6: held-out prediction trials: s (dot), real next state (circle), Phi's prediction (blue cross)."""
     ev = run.last_eval(task)
@@ -142,14 +150,11 @@ def fig_prediction(run: Run, task: str, path: Path, trials: int = 12) -> Path | 
         ax.plot(pred[:, a], pred[:, b], "x", color="tab:blue", ms=6, label="predicted s + Phi(s, u)")
         _setup_view(ax, v)
     err = np.linalg.norm(z["pred_hat"] - z["pred_ds"], axis=1)
-    axes[0, 0].legend(fontsize=7, loc="best")
-    fig.suptitle(
+    title = (
         f"{run.label}, {task}: prediction trials, epoch {epoch}\n"
-        f"held-out mean error {err.mean():.2f} {state_unit(run.cfg['tasks'][task])}",
-        fontsize=9,
+        f"held-out mean error {err.mean():.2f} {state_unit(run.cfg['tasks'][task])}"
     )
-    fig.tight_layout()
-    return save(fig, path)
+    return _save_trials(fig, axes, title, path)
 
 
 def fig_reaching(run: Run, task: str, path: Path) -> Path | None:
@@ -174,14 +179,11 @@ def fig_reaching(run: Run, task: str, path: Path) -> Path | None:
             ax.plot(p[-1, a], p[-1, b], "s", mfc="none", color=colour, ms=4)
         ax.plot(z["targets"][:, a], z["targets"][:, b], "x", color="tab:blue", ms=7, label="target")
         _setup_view(ax, v)
-    axes[0, 0].legend(fontsize=7, loc="best")
-    fig.suptitle(
+    title = (
         f"{run.label}, {task}: reaching trials, epoch {epoch}\nmean final error {z['final_error'].mean():.2f} {unit}, "
-        f"success {'–' if rate is None else f'{rate:.0%}'} (green: within {_tol(run, task):g} {unit}, red: state lost)",
-        fontsize=9,
+        f"success {'–' if rate is None else f'{rate:.0%}'} (green: within {_tol(run, task):g} {unit}, red: state lost)"
     )
-    fig.tight_layout()
-    return save(fig, path)
+    return _save_trials(fig, axes, title, path)
 
 
 def _tol(run: Run, task: str) -> float:
