@@ -27,6 +27,9 @@ log = logging.getLogger(__name__)
 
 # Joint targets this close to a limit count as reached, not clipped (encoder quantisation).
 CLIP_TOLERANCE_DEG = 1e-6
+# Robot s between MOTION_DONE polls (and encoder checks while a joint settles): a step waits out its whole
+# interval anyway, so a finer poll only adds lockstep stops.
+MOTION_POLL = 0.02
 
 
 def past_limits(target: np.ndarray, low: np.ndarray, high: np.ndarray) -> bool:
@@ -143,7 +146,7 @@ class HalEnvironment:
         self.last_error = None
         try:
             self.motion.position_move(target, self.joints)
-            t_done = self.motion.wait_motion_done(self.timeouts.motion, joints=self.joints)
+            t_done = self.motion.wait_motion_done(self.timeouts.motion, poll=MOTION_POLL, joints=self.joints)
         except MotionNotConfirmed as e:
             self.unconfirmed += 1
             self.last_error, t_done = e, None

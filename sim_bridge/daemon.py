@@ -185,11 +185,14 @@ class SimBridge:
 
     def _due(self) -> list[tuple[str, CameraPublisher]]:
         """The cameras whose next frame is due at the world's current ms (their schedule moves on)."""
+        if self.world.ms < self._next_due - 1e-6:  # the common case, every ms: no camera due
+            return []
         out = []
         for name, pub in self.cameras.items():
             if self.world.ms >= self._due_ms[name] - 1e-6:
                 self._due_ms[name] += self._period_ms[name]
                 out.append((name, pub))
+        self._next_due = min(self._due_ms.values(), default=math.inf)
         return out
 
     def _images(self) -> int:
@@ -202,6 +205,7 @@ class SimBridge:
     def _start_schedule(self) -> float:
         self._period_ms = {name: 1000.0 / cam.rate_hz for name, cam in self.cfg.cameras.items()}
         self._due_ms = dict.fromkeys(self.cameras, float(self.world.ms))  # first frame right away
+        self._next_due = min(self._due_ms.values(), default=math.inf)
         return time.monotonic()
 
     def _quiet_ms(self, target: int | float) -> int:
@@ -215,8 +219,8 @@ class SimBridge:
             return 1
         if step != math.inf:
             nxt = min(nxt, math.ceil(step * 1000.0 - 1e-4))
-        for due in self._due_ms.values():
-            nxt = min(nxt, math.ceil(due - 1e-6))
+        if self._next_due != math.inf:
+            nxt = min(nxt, math.ceil(self._next_due - 1e-6))
         return max(1, int(nxt) - ms) if nxt != math.inf else 1
 
     def _loop_free(self) -> None:

@@ -605,13 +605,27 @@ class MotionControl:
 
     def wait_motion_done(self, timeout: float = 10.0, poll: float = 0.005, joints: Joints = None) -> float:
         """Poll MOTION_DONE every `poll` robot seconds until all joints are done and the encoders confirm
-        the targets of the latest position_move; returns the robot time then.
+        the targets of the latest position_move (called as the move is sent: from when its trajectories
+        can have ended); returns the robot time then.
 
         Raises MotionNotConfirmed (MotionTimeout after `timeout` wall seconds) when they do not, or
         JointFault when the board reports a fault for a joint that did not get there.
         """
         idx = self._indices(joints)
         deadline = time.monotonic() + timeout
+        self._check_faults(idx)
+        now = self.clock.now()
+        with self._cond:
+            moved_now = bool(np.all(now - self._last_move[idx] < poll))
+            ahead = np.abs(self._targets[idx] - self._pos[idx])
+        travel = float(np.nan_to_num(ahead / self.ref_speeds[idx], nan=0.0).max(initial=0.0))
+        if moved_now and travel > poll:
+            # Called as the move was sent: a board's trajectory lasts distance / speed, so no poll says done
+            # before the slowest joint's ends (its start, the board's reference, is within a tolerance of the
+            # encoder: this sleep may end up to tolerance / speed after it, while the encoders still settle).
+            # One sleep, not a poll every `poll` from the start (each a stop of a lockstep world). If robot
+            # time stops, the polls below time out.
+            self.clock.wait_for(lambda: False, timeout, until=now + travel)
         resends = 0
         keys = [self._reply_key(i, p.Cmd.MOTION_DONE) for i in idx]
         asked: list[int] | None = None  # reply counts before the MOTION_DONE queries sent ahead of a sleep
