@@ -13,15 +13,14 @@ from __future__ import annotations
 
 import contextlib
 import threading
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from confsm.env import Transition
-from confsm.hal_env import past_limits
-from confsm.state_space import Distance, state_distance
+from confsm.hal_env import Fixation, past_limits
 from confsm.vision import Detection, MarkerConfig, detect_marker
 from drivers.config import from_dict
 from drivers.robot import RobotConfig, load_object, load_robot
@@ -146,34 +145,22 @@ class JointState:
 
 
 class FixatedState:
-    """A joint state read only once another task's marker state is within `within` of its goal, looked at
-    every `poll` robot seconds up to `wait` (as confsm.hal_env.FixatedState)."""
+    """A joint state read only once another task's marker state is at its goal, as `fixation` says (as
+    confsm.hal_env.FixatedState)."""
 
-    def __init__(
-        self,
-        joints: JointState,
-        marker: MarkerState,
-        goal: Sequence[float],
-        dist: Distance,
-        within: float,
-        wait: float,
-        poll: float,
-        threads: DirectThreads,
-    ):
-        self.joints, self.marker, self.goal, self.dist = joints, marker, np.asarray(goal, float), dist
-        self.within, self.wait, self.poll, self.threads = within, wait, poll, threads
+    def __init__(self, joints: JointState, marker: MarkerState, fixation: Fixation, threads: DirectThreads):
+        self.joints, self.marker, self.fixation, self.threads = joints, marker, fixation, threads
 
     def read(self) -> np.ndarray | None:
+        fx = self.fixation
         t = self.threads.now()
-        deadline = t + self.wait
-        while True:
-            m = self.marker.read()
-            if m is not None and float(self.dist(m, self.goal)) <= self.within:
-                return self.joints.read()
+        deadline = t + fx.wait
+        while not fx.holds(self.marker.read()):
             if t >= deadline:
                 return None
-            t = min(t + self.poll, deadline)
+            t = min(t + fx.poll, deadline)
             self.threads.sleep_until(t)
+        return self.joints.read()
 
 
 class DirectEnvironment:
@@ -267,18 +254,8 @@ class DirectEnvironments(Mapping):
             self._enable_part(st.part)
             state = JointState(self.robot, list(st.joints))
             if st.fixated_within is not None:
-                f = exp.settlers()[name]
-                marker, goal = self._marker(exp, f), exp.tasks[f].exploration.goal_state
-                state = FixatedState(
-                    state,
-                    marker,
-                    goal,
-                    state_distance(exp.tasks[f]),
-                    st.fixated_within,
-                    st.fixated_wait,
-                    exp.interval(f),
-                    self.threads,
-                )
+                marker = self._marker(exp, exp.settlers()[name])
+                state = FixatedState(state, marker, Fixation.of(exp, name), self.threads)
         return DirectEnvironment(task, exp.interval(name), self.robot, state, self.threads)
 
     def __getitem__(self, name: str) -> DirectEnvironment:

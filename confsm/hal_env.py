@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -74,37 +75,46 @@ class JointState:
         return pos
 
 
+@dataclass(frozen=True)
+class Fixation:
+    """When a fixated joint state is read: once `dist(marker, goal) <= within`, the marker looked at every
+    `poll` robot seconds for up to `wait` (the HAL's and the direct robot's `FixatedState`)."""
+
+    goal: Sequence[float]
+    dist: Distance
+    within: float
+    wait: float
+    poll: float
+
+    @classmethod
+    def of(cls, exp: ExperimentConfig, task: str) -> Fixation:
+        """`task`'s fixation: its settler's marker at the settler's goal, looked at every settler step."""
+        f, st = exp.settlers()[task], exp.tasks[task].state
+        dist = state_distance(exp.tasks[f])  # pixels, mean over the cameras
+        return cls(exp.tasks[f].exploration.goal_state, dist, st.fixated_within, st.fixated_wait, exp.interval(f))
+
+    def holds(self, m: np.ndarray | None) -> bool:
+        return m is not None and float(self.dist(m, np.asarray(self.goal, float))) <= self.within
+
+
 class FixatedState:
     """A joint state read only while another task's marker state is at its goal (iCub reaching: the
     gaze is where the hand is only while fixation holds the hand at the image centres).
 
-    After `t` the marker is looked at every `poll` robot seconds, up to `wait`; the joints are read
-    once `dist(marker, goal) <= within`, else the state is None.
+    After `t` the marker is looked at as `fixation` says; the joints are read once it holds, else the
+    state is None.
     """
 
-    def __init__(
-        self,
-        joints: JointState,
-        marker: MarkerState,
-        goal: Sequence[float],
-        dist: Distance,
-        within: float,
-        wait: float,
-        poll: float,
-        clock: RobotTime,
-    ):
-        self.joints, self.marker, self.goal, self.dist = joints, marker, np.asarray(goal, float), dist
-        self.within, self.wait, self.poll, self.clock = within, wait, poll, clock
-
-    def fixated(self, m: np.ndarray | None) -> bool:
-        return m is not None and float(self.dist(m, self.goal)) <= self.within
+    def __init__(self, joints: JointState, marker: MarkerState, fixation: Fixation, clock: RobotTime):
+        self.joints, self.marker, self.fixation, self.clock = joints, marker, fixation, clock
 
     def read_after(self, t: float) -> np.ndarray | None:
-        deadline = t + self.wait
-        while not self.fixated(self.marker.read_after(t)):
+        fx = self.fixation
+        deadline = t + fx.wait
+        while not fx.holds(self.marker.read_after(t)):
             if t >= deadline:
                 return None
-            t = min(t + self.poll, deadline)
+            t = min(t + fx.poll, deadline)
             self.clock.sleep_until(t, timeout=self.joints.timeout)
         return self.joints.read_after(t)
 
@@ -232,12 +242,8 @@ class HalRobot:
         else:
             state = JointState(self.part(st.part), list(st.joints), self.clock, self.timeouts.frame)
             if st.fixated_within is not None:
-                f = exp.settlers()[task_name]
-                marker, goal = self._marker(exp, f), exp.tasks[f].exploration.goal_state
-                dist = state_distance(exp.tasks[f])  # pixels, mean over the cameras
-                state = FixatedState(
-                    state, marker, goal, dist, st.fixated_within, st.fixated_wait, exp.interval(f), self.clock
-                )
+                marker = self._marker(exp, exp.settlers()[task_name])
+                state = FixatedState(state, marker, Fixation.of(exp, task_name), self.clock)
         return HalEnvironment(task, exp.interval(task_name), self.part(task.part), state, self.clock, self.timeouts)
 
     def close(self) -> None:

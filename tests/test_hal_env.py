@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from confsm.config import StateConfig, TaskConfig, load_experiment
-from confsm.hal_env import FixatedState, HalEnvironment, HalRobot
+from confsm.hal_env import FixatedState, Fixation, HalEnvironment, HalRobot
 from confsm.metrics import state_distance
 from drivers.can.motion_control import MotionControlError, MotionNotConfirmed
 from drivers.robot import load_robot
@@ -51,14 +51,14 @@ class Joints:
 
 def test_gaze_is_read_once_the_hand_is_fixated():
     clock = FakeClock()
-    st = FixatedState(Joints(), Marker(fixed_at=10.3), GOAL, DIST, within=10.0, wait=1.0, poll=0.2, clock=clock)
+    st = FixatedState(Joints(), Marker(fixed_at=10.3), Fixation(GOAL, DIST, within=10.0, wait=1.0, poll=0.2), clock)
     np.testing.assert_allclose(st.read_after(10.0), [10.4, 1.0, 2.0])
     np.testing.assert_allclose(clock.sleeps, [10.2, 10.4])  # polled at the fixation interval, robot time
 
 
 def test_gaze_is_not_seen_when_fixation_does_not_hold_within_the_wait():
     clock = FakeClock()
-    st = FixatedState(Joints(), Marker(fixed_at=99.0), GOAL, DIST, within=10.0, wait=0.5, poll=0.2, clock=clock)
+    st = FixatedState(Joints(), Marker(fixed_at=99.0), Fixation(GOAL, DIST, within=10.0, wait=0.5, poll=0.2), clock)
     assert st.read_after(10.0) is None
     np.testing.assert_allclose(clock.sleeps, [10.2, 10.4, 10.5])
 
@@ -70,7 +70,7 @@ def test_a_lost_hand_is_not_fixated():
         def read_after(self, t):
             return None
 
-    st = FixatedState(Joints(), Lost(), GOAL, DIST, within=10.0, wait=0.0, poll=0.2, clock=clock)
+    st = FixatedState(Joints(), Lost(), Fixation(GOAL, DIST, within=10.0, wait=0.0, poll=0.2), clock)
     assert st.read_after(3.0) is None and clock.sleeps == []
 
 
