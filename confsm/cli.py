@@ -142,7 +142,7 @@ def same_config(path: Path, cfg: ExperimentConfig) -> bool:
     """Whether the run folder's config.yaml is `cfg` but for what a resume may change (`epochs`, ...)."""
     import yaml
 
-    from confsm.experiment import same_run
+    from confsm.run_folder import same_run
     from drivers import config as _config
 
     return same_run(yaml.safe_load(path.read_text())) == same_run(_config.to_dict(cfg))
@@ -155,7 +155,6 @@ def run_learner(args: argparse.Namespace, embedded: bool) -> int:
     print(f"confsm: {exp.name}: starting the {what}, run folder {out}", file=sys.stderr, flush=True)
     if args.resume and not out.exists():
         raise ConfigError(str(out), "--out", "an existing run folder to resume", str(out))
-    from confsm.experiment import run_experiment
     from confsm.metrics import make_evaluators
     from confsm.run_folder import CONFIG, STORE
 
@@ -187,6 +186,8 @@ def run_learner(args: argparse.Namespace, embedded: bool) -> int:
                     stack.callback(close_stream, rec)
                     view = RunView(rec, out / STORE, confidence_grids(exp)).start()
                     stack.callback(view.close)
+                from confsm.experiment import run_experiment  # torch: seconds, after the robot was found
+
                 watch = getattr(envs, "watch", None)
                 run_experiment(kept, envs, out, resume=resume, evaluators=evaluators, threads=threads, robot=watch)
             break

@@ -50,7 +50,17 @@ from confsm.env import Environment, FreeThreads, TaskThreads
 from confsm.learner import TaskLearner
 from confsm.progress import Progress
 from confsm.robot_watch import RobotWatch
-from confsm.run_folder import CHECKPOINTS, CONFIDENCE, CONFIG, LOCK, METRICS, STORE, RunFolderError
+from confsm.run_folder import (
+    CHECKPOINTS,
+    CONFIDENCE,
+    CONFIG,
+    LOCK,
+    METRICS,
+    RESUMABLE,
+    STORE,
+    RunFolderError,
+    same_run,
+)
 from confsm.store import (
     SampleStore,
     atomic_write_bytes,
@@ -75,14 +85,6 @@ def _plain(v: Any) -> Any:
     if isinstance(v, (np.integer, np.bool_)):
         return v.item()
     return v
-
-
-RESUMABLE = ("epochs", "on_robot_lost")  # what a resume may change in a run's config
-
-
-def same_run(cfg: Mapping[str, Any]) -> dict[str, Any]:
-    """A run's config as plain data, less what a resume may change (`RESUMABLE`)."""
-    return {k: v for k, v in cfg.items() if k not in RESUMABLE}
 
 
 def make_learners(cfg: ExperimentConfig) -> dict[str, TaskLearner]:

@@ -20,7 +20,7 @@ from typing import Any
 from drivers.liveliness import LivelinessWatcher, alive_key
 
 ROBOT_SIDES = ("sim", "robot")  # the daemons that are the robot: the simulator, a real robot's side
-SAY_AFTER = 5.0  # wall s before a learner started without a robot says it is waiting for one
+SAY_AFTER = 2.0  # wall s before a learner started without a robot says it is waiting for one
 EXIT_ROBOT_LOST = 3  # `confsm run|learn`'s exit status when the robot is gone (`--resume` continues)
 
 

@@ -32,6 +32,14 @@ LOCK = ".lock"
 EVAL = "eval"
 
 
+RESUMABLE = ("epochs", "on_robot_lost")  # what a resume may change in a run's config
+
+
+def same_run(cfg: dict[str, Any]) -> dict[str, Any]:
+    """A run's config as plain data, less what a resume may change (`RESUMABLE`)."""
+    return {k: v for k, v in cfg.items() if k not in RESUMABLE}
+
+
 def read_config(run: str | Path) -> dict[str, Any]:
     """The run's `config.yaml` as plain values."""
     return yaml.safe_load((Path(run) / CONFIG).read_text())
