@@ -226,9 +226,9 @@ def confidence_activeness_figure(runs: Sequence[Run]) -> Figure:
                         alpha=0.3,
                         label="C of the visited cell",
                     )
-                ax.plot(step, rate, color="tab:orange", label=f"activeness rate (S-space share, last {k})")
+                ax.plot(step, rate, color="tab:orange", label="activeness rate (S-space share of the last K steps)")
             ax.set_ylim(0, 1.02)
-            ax.set_title(f"{task}, {run.label}", fontsize=9)
+            ax.set_title(f"{task}, {run.label} (K = {k})", fontsize=9)
             ax.set_xlabel(f"exploration steps of {task}", fontsize=8)
             ax.tick_params(labelsize=7)
             handles, labels = ax.get_legend_handles_labels()

@@ -144,6 +144,8 @@ def test_fig9_legend_covers_no_panel(planar_runs):
     (legend,) = fig.legends
     assert all(ax.get_legend() is None for ax in fig.axes)
     box = legend.get_window_extent()
-    assert len(legend.get_texts()) >= 3
+    shown = [t.get_text() for t in legend.get_texts()]
+    rate = "activeness rate (S-space share of the last K steps)"
+    assert shown == ["confidence (global C)", "C of the visited cell", rate]  # once each, for every panel
     for ax in fig.axes:
         assert not box.overlaps(ax.get_window_extent()), ax.get_title()
