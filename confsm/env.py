@@ -23,8 +23,9 @@ class Transition:
     previous step's `s_next`), i.e. the state the command was chosen from; `s_next` the state
     after the motion. Either is None when the marker was not visible: such a step is recorded
     but not learned from. `u_commanded` is the displacement asked for (degrees, motor order),
-    `u_executed` what was sent after clipping the target to the joint limits; `clipped` says
-    whether any joint was clipped. `time` is the robot time (seconds) the command was sent.
+    `u_executed` the measured displacement (the card stops a target beyond a limit at the limit);
+    `clipped` says whether any joint's target lay beyond a limit. `time` is the robot time (seconds)
+    the command was sent.
     """
 
     s: np.ndarray | None

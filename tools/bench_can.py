@@ -267,7 +267,7 @@ def latencies(bus: can.BusABC, samples: int, seed: int = 0) -> tuple[list[float]
     queries, moves = [], []
 
     def is_reply(msg: can.Message) -> bool:
-        return msg.arbitration_id == reply_id and msg.data[0] & p.CMD_MASK == p.Cmd.GET_ENCODER_POSITION
+        return msg.arbitration_id == reply_id and p.split_head(msg.data[0])[1] == p.Cmd.GET_ENCODER_POSITION
 
     for _ in range(samples):
         time.sleep(rng.uniform(0.005, 0.015))  # sample every phase of the cards' 1 ms and 5 ms schedules
