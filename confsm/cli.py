@@ -9,6 +9,9 @@
 - `confsm record ROBOT.yaml --out FILE.mcap`, `confsm replay FILE.mcap`: MCAP recordings of a robot
   (`confsm/record.py`); `confsm view ROBOT.yaml`: a live Rerun view (`confsm/view.py`).
 
+Exit status: 0 done; 2 a config or run-folder error (one line naming the file and the field, nothing
+started); 3 the robot side is gone (`on_robot_lost: exit`, or none came up): `--resume` continues the run.
+
 A run folder stands alone: its `config.yaml` names `robot.yaml` beside it (the robot config with every
 override applied) and the held-out sets by absolute path, so `confsm run RUN/config.yaml --out NEW`
 repeats the run from anywhere.
