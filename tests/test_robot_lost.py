@@ -15,6 +15,8 @@ import time
 import uuid
 from pathlib import Path
 
+import pytest
+
 from confsm.robot_watch import EXIT_ROBOT_LOST
 from drivers.zenoh_session import free_tcp_endpoint
 
@@ -123,6 +125,7 @@ def wait_rows(store: Path, n: int, learner: Proc) -> list[tuple]:
     return got
 
 
+@pytest.mark.slow
 def test_a_learner_whose_simulator_is_killed_exits_in_one_line_and_resumes_onto_a_new_one(tmp_path):
     robot = robot_sets(tmp_path)
     out = tmp_path / "run"
@@ -153,6 +156,7 @@ def test_a_learner_whose_simulator_is_killed_exits_in_one_line_and_resumes_onto_
     assert len(instances) == 2 and None not in instances  # the two simulators' samples are told apart
 
 
+@pytest.mark.slow
 def test_a_waiting_learner_goes_on_with_a_new_simulator(tmp_path):
     robot = robot_sets(tmp_path)
     out = tmp_path / "run"
