@@ -1,5 +1,6 @@
 """The HIL contract over python-can's `virtual` bus (cards in a CardRack thread), plus host-driver details."""
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -7,6 +8,7 @@ import sys
 import threading
 import time
 import uuid
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +23,7 @@ from drivers.can.card import cards_for
 from drivers.can.card_server import FollowerJoint, backend_factory, serve
 from drivers.can.config import JointConfig
 from drivers.can.motion_control import (
+    SPEED_WINDOW,
     CommandRateWarning,
     JointFault,
     MotionControl,
@@ -47,10 +50,12 @@ class VirtualRig:
         self.rack.call_soon(lambda: card.inject_fault(joint.channel, bits))
 
 
-@pytest.fixture
-def virtual_rig():
+@contextlib.contextmanager
+def open_virtual_rig(robot_time: bool = False) -> Iterator[VirtualRig]:
+    """Cards in a wall-time CardRack thread; with `robot_time` the bus keeps the rack's stamps (its tick
+    times, as `drivers.can.bus.make_bus` does) instead of restamping frames with the wall time they left."""
     channel = f"hil-{uuid.uuid4().hex}"
-    cards_bus = can.Bus(interface="virtual", channel=channel)
+    cards_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=robot_time)
     host_bus = can.Bus(interface="virtual", channel=channel)
     rack = CardRack(cards_bus, cards_for(CONTRACT_JOINTS))
     try:
@@ -61,6 +66,12 @@ def virtual_rig():
         host_bus.shutdown()
         cards_bus.shutdown()
     assert rack.error is None
+
+
+@pytest.fixture
+def virtual_rig():
+    with open_virtual_rig() as rig:
+        yield rig
 
 
 class TestVirtual(MotionControlContract):
@@ -291,23 +302,36 @@ def test_several_parts_share_one_host_bus(virtual_rig):
         assert mc.control_modes() == [p.ControlMode.IDLE] * 2
 
 
-def test_velocity_mode_and_encoder_speeds(virtual_rig):
-    with MotionControl("arm", virtual_rig.joints, virtual_rig.bus, reply_timeout=2.0) as mc:
-        mc.set_control_mode("velocity", joints=["j1", "j2"])
-        start = fresh_encoders(mc, after=mc.clock.now())
-        mc.velocity_move([-20.0, 30.0], joints=["j1", "j2"])
-        deadline = time.monotonic() + WAIT
-        while abs(mc.encoders()[0][2] - start[2]) < 6.0:  # 0.2 s at 30 deg/s, well inside the limits
-            assert time.monotonic() < deadline
-            time.sleep(0.01)
-        speeds = []
-        for _ in range(5):  # the median of several windows: a wall-time rack on a busy machine skips ticks
-            speeds.append(mc.encoder_speeds(["j1", "j2"]))
-            time.sleep(0.06)
-        assert np.median(speeds, axis=0) == pytest.approx([-20.0, 30.0], rel=0.2)
-        assert not mc.motion_done(["j2"])
-        mc.stop()
-        mc.wait_motion_done(timeout=WAIT)
-        held = fresh_encoders(mc, after=mc.clock.now())
-        time.sleep(0.1)
-        assert fresh_encoders(mc, after=mc.clock.now()) == pytest.approx(held, abs=0.02)
+def test_velocity_mode_and_encoder_speeds_in_robot_time():
+    """Speeds are robot-time facts: the positions the cards broadcast over their stamps (the rack's tick
+    times) run at the commanded speed, and so does `encoder_speeds`, even across a rack that stalls and
+    then replays its missed ticks in a burst (restamped with the wall time they leave, those frames once
+    measured twice the speed)."""
+    with open_virtual_rig(robot_time=True) as rig:
+        rig.rack.MAX_CATCH_UP = 10**9  # every missed tick replayed at its own time: robot time never jumps
+        joints = ["j1", "j2"]
+        tpd = np.array([j.ticks_per_deg for j in rig.joints[1:]])
+        command = np.array([-20.0, 30.0])
+        expected = np.round(command * tpd / 10) * 10 / tpd  # the card runs in units of 10 ticks/s
+        tick = 1 / np.abs(tpd)  # deg: the broadcasts' resolution
+        with MotionControl("arm", rig.joints, rig.bus, reply_timeout=2.0) as mc:
+            mc.set_control_mode("velocity", joints=joints)
+            fresh_encoders(mc, after=mc.clock.now())
+            mc.velocity_move(list(command), joints=joints)
+            begin = mc.clock.now()
+            fresh_encoders(mc, after=begin + 2 * SPEED_WINDOW)  # the first window after the move is whole
+            pos0, stamp0 = (a[1:] for a in mc.encoders())
+            for _ in range(4):
+                rig.rack.call_soon(lambda: time.sleep(0.03))  # the rack falls 30 ticks behind, then catches up
+                fresh_encoders(mc, after=mc.clock.now() + 2 * SPEED_WINDOW)
+                speeds = mc.encoder_speeds(joints)
+                assert np.all(abs(speeds - expected) <= 2 * tick / SPEED_WINDOW), speeds
+            pos1, stamp1 = (a[1:] for a in mc.encoders())
+            assert np.all(stamp1 - stamp0 > 0.2)
+            assert np.all(abs(pos1 - pos0 - expected * (stamp1 - stamp0)) <= 2 * tick), (pos1 - pos0, stamp1 - stamp0)
+            assert not mc.motion_done(["j2"])
+            mc.stop()
+            mc.wait_motion_done(timeout=WAIT)
+            held = fresh_encoders(mc, after=mc.clock.now())
+            time.sleep(0.1)
+            assert fresh_encoders(mc, after=mc.clock.now()) == pytest.approx(held, abs=0.02)
