@@ -1,5 +1,11 @@
-# james_active.yaml, the learner a client of the router (configs/routed/learner.yaml).
-# James, 2-D visual reaching (paper section III-B, Table II/III): active motor babbling.
+# configs/experiments/james_active.yaml (the main job), the learner a client of the router
+# (configs/routed/learner.yaml).
+# James, 2-D visual reaching (paper section III-B, Table II/III): the main job, the best active variant
+# measured on the rest-pose held-out set (docs/results.md, issue #16): active motor babbling with the
+# least-confident-neighbour goal and the three confidence fixes measured on the prototype (SPEC.md), the
+# same per-step compute and robot time as the paper's literal rule (james_literal.yaml). The arm7 options
+# do not carry over: the HAL's transitions carry no postures (network.context, memory_start and
+# episode_steps need them), and James' 2 joints determine the posture from the marker anyway.
 # s = the green hand marker (x, y) in the eye camera; u = displacements of the upper-arm
 # roll (r_shoulder_yaw) and the shoulder pitch (r_shoulder_pitch). Every value not set here
 # is the paper's (Table III) or our documented choice (confsm/config.py).
@@ -23,8 +29,16 @@ tasks:
     state_low: [0.0, 0.0]
     state_high: [320.0, 240.0]
     confidence: {kind: map, grid: [8, 8]}
-    # The paper's literal James rule: s* = the most confident neighbouring cell.
-    exploration: {mode: active, goal: most_confident_neighbour}
-    # Held-out reaching every 5 epochs (0, 5, ..., 20, the epochs of Fig. 5): each evaluation is 80
-    # motions of robot time; `--set tasks.reach.evaluation.every=1` for finer learning curves.
-    evaluation: {every: 5, heldout: ../experiments/heldout/james_reach.npz}
+    # s* = the least confident neighbouring cell; confidence scored only on U-space steps that were
+    # not clipped at a joint limit; a goal cell given up after 2 clipped S-space steps toward it.
+    exploration:
+      mode: active
+      goal: least_confident_neighbour
+      score_only_u_space: true
+      skip_clipped: true
+      give_up_after_clipped: 2
+    # Held-out reaching (issue #16): 16 targets far apart over the image, each reached from the rest pose
+    # in 10 closed-loop S-space commands (a scripted servo needs at most 9: heldout/james_reach_rest.npz,
+    # `confsm heldout`), at epochs 0 and 20: each evaluation is 16 x (1 + 10) = 176 motions of robot
+    # time; `--set tasks.reach.evaluation.every=2` for learning curves.
+    evaluation: {heldout: ../experiments/heldout/james_reach_rest.npz, start: rest, targets: 16, steps: 10, every: 20}
