@@ -39,8 +39,9 @@ from typing import Any
 import numpy as np
 
 from confsm.compose import split_overrides
-from confsm.run_folder import read_metrics
+from confsm.run_folder import read_config, read_metrics
 from confsm.runners import CliRunner, InProcessRunner, Runner, RunSpec, open_executor, run_one
+from confsm.state_space import state_unit
 from confsm.stats import aggregate, curve, samples_to_threshold, sign_flip_test
 
 # Exploration overrides per arm (applied to every task). `literal` is the paper's James rule as
@@ -203,7 +204,8 @@ def analyse(specs: Sequence[RunSpec], ref: str, budget_epoch: int | None = None)
         curves = {k: {a: aggregate(runs, task, k) for a, runs in by_arm.items()} for k, _, _ in METRICS}
         primary = primary_metric(curves, ref)
         r = curves[primary].get(ref)
-        tr: dict[str, Any] = {"curves": curves, "primary": primary}
+        ref_run = next(s.out for s in specs if s.arm == ref)
+        tr: dict[str, Any] = {"curves": curves, "primary": primary, "unit": state_unit(read_config(ref_run), task)}
         if r is not None and r["mean"][-1] is not None:
             # On the mean curves (as asked), and on the median curves: one bad seed can drag a mean.
             for stat in ("mean", "median"):
@@ -283,6 +285,7 @@ def _plot_curves(res: dict[str, Any], out: Path) -> list[Path]:
             if lower:
                 ax.set_yscale("log")
             ax.set_xlabel("samples (exploration steps)")
+            ax.set_ylabel(tr["unit"] if key.endswith("_error") else "0 to 1")
             ax.set_title(f"{task}: {title}\nmean over seeds, bands: +-1 sd and min-max", fontsize=9)
             ax.legend(fontsize=7)
             fig.tight_layout()

@@ -34,11 +34,6 @@ def figure_epochs(last: int) -> list[int]:
     return sorted({int(round(v)) for v in np.linspace(0, last, 5)})
 
 
-def state_unit(task_cfg: dict) -> str:
-    """The unit of a task's state, and so of its reaching and prediction errors: px (marker) or deg (joints)."""
-    return "px" if task_cfg["state"]["kind"] == "marker" else "deg"
-
-
 def map_axes(task_cfg: dict) -> tuple[list[float], str, str, str]:
     """A 2-D state's (imshow extent, origin, x label, y label): a camera image's pixels with y down, or two angles."""
     lo, hi, st = task_cfg["state_low"], task_cfg["state_high"], task_cfg["state"]

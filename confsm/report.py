@@ -31,9 +31,9 @@ import numpy as np  # noqa: E402
 from matplotlib.artist import Artist  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
-from confsm.figures import save, state_unit, write_comparison, write_run_figures  # noqa: E402
+from confsm.figures import save, write_comparison, write_run_figures  # noqa: E402
 from confsm.run_folder import STORE, eval_files, read_config, read_metrics  # noqa: E402
-from confsm.state_space import default_tolerance  # noqa: E402
+from confsm.state_space import default_tolerance, state_unit  # noqa: E402
 from confsm.store import SampleStore  # noqa: E402
 
 HELDOUT_CURVES = [
@@ -152,7 +152,7 @@ def fig_prediction(run: Run, task: str, path: Path, trials: int = 12) -> Path | 
     err = np.linalg.norm(z["pred_hat"] - z["pred_ds"], axis=1)
     title = (
         f"{run.label}, {task}: prediction trials, epoch {epoch}\n"
-        f"held-out mean error {err.mean():.2f} {state_unit(run.cfg['tasks'][task])}"
+        f"held-out mean error {err.mean():.2f} {state_unit(run.cfg, task)}"
     )
     return _save_trials(fig, axes, title, path)
 
@@ -165,7 +165,7 @@ def fig_reaching(run: Run, task: str, path: Path) -> Path | None:
     epoch, z = ev
     vs = views(run.cfg["tasks"][task])
     rate = run.last(task).get("heldout_reach_success")
-    unit = state_unit(run.cfg["tasks"][task])
+    unit = state_unit(run.cfg, task)
     fig, axes = plt.subplots(1, len(vs), figsize=(max(5.6, 4.2 * len(vs)), 3.8), squeeze=False)
     for ax, v in zip(axes[0], vs, strict=True):
         a, b = v[0], v[1]
@@ -249,7 +249,7 @@ def heldout_figure(runs: Sequence[Run], task: str) -> Figure | None:
     keys = [(k, t) for k, t in HELDOUT_CURVES if any(len(r.series(task, k)[0]) for r in have)]
     if not keys:
         return None
-    unit = state_unit(have[0].cfg["tasks"][task])
+    unit = state_unit(have[0].cfg, task)
     fig, axes = plt.subplots(1, len(keys), figsize=(3.3 * len(keys), 3.0), squeeze=False)
     for ax, (key, title) in zip(axes[0], keys, strict=True):
         for run in have:

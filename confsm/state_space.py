@@ -56,3 +56,11 @@ def u_space_command(motor: MotorConfig, motor_dim: int, rng: np.random.Generator
 def s_space_command(psi: Model, s: np.ndarray, goal: np.ndarray, box: tuple[float, float]) -> np.ndarray:
     """An S-space command toward `goal`: `clip(Psi(s, goal - s), box)` (eq. 6; not finite if Psi diverged)."""
     return np.clip(psi(s, goal - s), *box)
+
+
+def state_unit(cfg: dict, task: str) -> str:
+    """The unit of a run's task state, and so of its reaching and prediction errors: px (a camera's marker),
+    deg (joints), or arm lengths (the planar arm's hand point, `planar.observe: hand`)."""
+    if cfg.get("environment") == "planar" and (cfg.get("planar") or {}).get("observe") == "hand":
+        return "arm lengths"
+    return "px" if cfg["tasks"][task]["state"]["kind"] == "marker" else "deg"

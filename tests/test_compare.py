@@ -114,6 +114,7 @@ def test_comparison_writes_curves_thresholds_and_tests(comparison):
     saved = json.loads((out / "compare.json").read_text())
     assert saved["reference"] == "passive" and saved["arms"] == ["passive", "literal", "least_confident_fixed"]
     tr = saved["tasks"]["reach"]
+    assert tr["unit"] == "px"  # the planar camera's marker: the curves' error axes are labelled in pixels
     passive = tr["curves"]["heldout_reach_error"]["passive"]
     assert passive["samples"] == [0.0, 10.0, 20.0, 30.0] and len(passive["per_seed"]) == 2
     assert tr["threshold_mean"] == pytest.approx(passive["mean"][-1])
