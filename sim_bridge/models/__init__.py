@@ -103,3 +103,24 @@ def check_mount(robot_cfg: RobotConfig, camera: str, mount: CameraMount, mounts:
 def fovy_deg(fy: float, height: int) -> float:
     """MuJoCo's vertical field of view for a pinhole of focal length `fy` pixels."""
     return math.degrees(2.0 * math.atan(height / (2.0 * fy)))
+
+
+def mjcf_prologue(model: str, width: int, height: int) -> str:
+    """The MJCF every model starts with, up to its first body: no contacts, an offscreen buffer of the
+    cameras' size, no shadows (llvmpipe renders on CPU-only hosts), one light; `<worldbody>` left open."""
+    return f"""<mujoco model="{model}">
+  <compiler angle="degree" autolimits="true"/>
+  <option integrator="implicitfast">
+    <flag contact="disable"/>
+  </option>
+  <visual>
+    <global offwidth="{width}" offheight="{height}"/>
+    <headlight ambient="0.35 0.35 0.35" diffuse="0.4 0.4 0.4" specular="0 0 0"/>
+    <quality shadowsize="0" offsamples="0" numslices="12" numstacks="6" numquads="1"/>
+  </visual>
+  <default>
+    <geom contype="0" conaffinity="0" rgba="0.72 0.72 0.75 1"/>
+  </default>
+  <worldbody>
+    <light name="top" directional="true" pos="0 0 2" dir="0.2 0.1 -1" castshadow="false"
+           diffuse="0.5 0.5 0.5" specular="0 0 0"/>"""

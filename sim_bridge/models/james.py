@@ -27,7 +27,7 @@ import mujoco
 import numpy as np
 
 from drivers.config import ConfigError
-from sim_bridge.models import HIDDEN_FROM_EYES, MARKER, camera_mount, check_mount, fovy_deg
+from sim_bridge.models import HIDDEN_FROM_EYES, MARKER, camera_mount, check_mount, fovy_deg, mjcf_prologue
 
 if TYPE_CHECKING:
     from drivers.robot import RobotConfig
@@ -85,22 +85,7 @@ def mjcf(robot_cfg: RobotConfig, sim: SimConfig) -> str:
     }
     actuators = "\n".join(f'<position name="{n}" joint="{n}" kp="{ARM_KP}" kv="{ARM_KV}"/>' for n in JOINT_RANGES)
     return f"""
-<mujoco model="james">
-  <compiler angle="degree" autolimits="true"/>
-  <option integrator="implicitfast">
-    <flag contact="disable"/>
-  </option>
-  <visual>
-    <global offwidth="{width}" offheight="{height}"/>
-    <headlight ambient="0.35 0.35 0.35" diffuse="0.4 0.4 0.4" specular="0 0 0"/>
-    <quality shadowsize="0" offsamples="0" numslices="12" numstacks="6" numquads="1"/>
-  </visual>
-  <default>
-    <geom contype="0" conaffinity="0" rgba="0.72 0.72 0.75 1"/>
-  </default>
-  <worldbody>
-    <light name="top" directional="true" pos="0 0 2" dir="0.2 0.1 -1" castshadow="false"
-           diffuse="0.5 0.5 0.5" specular="0 0 0"/>
+{mjcf_prologue("james", width, height)}
     <body name="torso">
       <geom name="torso" type="box" pos="0 0 0.12" size="0.06 0.1 0.14"/>
       <geom name="neck" type="capsule" fromto="0 0 0.26 0 0 0.33" size="0.025"/>

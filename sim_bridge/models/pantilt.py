@@ -25,7 +25,15 @@ import mujoco
 import numpy as np
 
 from drivers.config import ConfigError
-from sim_bridge.models import HIDDEN_FROM_EYES, MARKER, camera_mount, check_mount, fovy_deg, model_options
+from sim_bridge.models import (
+    HIDDEN_FROM_EYES,
+    MARKER,
+    camera_mount,
+    check_mount,
+    fovy_deg,
+    mjcf_prologue,
+    model_options,
+)
 
 if TYPE_CHECKING:
     from drivers.robot import RobotConfig
@@ -86,22 +94,7 @@ def mjcf(robot_cfg: RobotConfig, sim: SimConfig) -> str:
     )
     newline = "\n        "
     return f"""
-<mujoco model="pantilt">
-  <compiler angle="degree" autolimits="true"/>
-  <option integrator="implicitfast">
-    <flag contact="disable"/>
-  </option>
-  <visual>
-    <global offwidth="{width}" offheight="{height}"/>
-    <headlight ambient="0.35 0.35 0.35" diffuse="0.4 0.4 0.4" specular="0 0 0"/>
-    <quality shadowsize="0" offsamples="0" numslices="12" numstacks="6" numquads="1"/>
-  </visual>
-  <default>
-    <geom contype="0" conaffinity="0" rgba="0.72 0.72 0.75 1"/>
-  </default>
-  <worldbody>
-    <light name="top" directional="true" pos="0 0 2" dir="0.2 0.1 -1" castshadow="false"
-           diffuse="0.5 0.5 0.5" specular="0 0 0"/>
+{mjcf_prologue("pantilt", width, height)}
     <geom name="stand" type="cylinder" fromto="0 0 0 0 0 {PAN_AXIS[2] - 0.04}" size="0.02"/>
     <body name="pan_link" pos="{_fmt(PAN_AXIS)}" gravcomp="1">
       <joint name="pan" axis="0 0 1" range="-90 90" armature="0.01" damping="0.02"/>
