@@ -212,11 +212,11 @@ class SimBridge:
         """How many ms physics may advance in one call from now: up to the next ms at which a card needs a
         control step, a camera is due, or `target` (at least 1). Only a lockstep advance does this: its
         clients wait, so no frame comes in between (a stranger's is answered at the next stop)."""
+        step = self.rack.next_step()
+        if step <= self.world.time:  # a card steps now (-inf: every tick), the common case while one moves
+            return 1
         ms = self.world.ms
         nxt = target
-        step = self.rack.next_step()
-        if step == -math.inf:
-            return 1
         if step != math.inf:
             nxt = min(nxt, math.ceil(step * 1000.0 - 1e-4))
         if self._next_due != math.inf:
@@ -275,9 +275,12 @@ class SimBridge:
             if target == math.inf and not awaited:
                 sync.wait(HOLD_WAIT)  # waits for a camera this robot does not have: only a timeout ends it
                 continue
-            while world.ms < target and not self._stop.is_set():
+            stopped = self._stop.is_set
+            while world.ms < target and not stopped():
                 world.step_ms(self._quiet_ms(target))
                 rack.tick(world.time)
+                if world.ms < self._next_due - 1e-6:  # `_due`'s common case, inlined: no camera due
+                    continue
                 frame = False
                 for name, pub in self._due():
                     if name in awaited:

@@ -53,6 +53,7 @@ _POSITION_BIT = p.policy_bit(p.Periodic.POSITION)
 _STATUS_BIT = p.policy_bit(p.Periodic.STATUS)
 _SETTABLE_MODES = frozenset({p.ControlMode.IDLE, p.ControlMode.POSITION, p.ControlMode.VELOCITY})
 _DRIVEN_MODES = frozenset({p.ControlMode.POSITION, p.ControlMode.VELOCITY})
+_POSITION, _VELOCITY = p.ControlMode.POSITION, p.ControlMode.VELOCITY  # looked up every ms
 
 
 def _clamp(x: float, lo: float, hi: float) -> float:
@@ -155,14 +156,21 @@ class _Axis:
         self.last_now = now
 
     def step(self, now: float) -> None:
-        if self.mode == p.ControlMode.POSITION:
+        mode = self.mode
+        if mode == _POSITION:
             if self.moving:
-                if now - self.t0 >= self.duration - _EPS:
+                s = now - self.t0
+                if s >= self.duration - _EPS:
                     self.ref, self.moving = self.target, False
                 else:
-                    self.ref = self.limited(self.state(now)[0])
-            self.drive()
-        elif self.mode == p.ControlMode.VELOCITY:
+                    # state(now)[0] and limited(), inlined: this runs every ms of a move.
+                    s = s if s > 0.0 else 0.0
+                    c0, c1, c2, c3, c4, c5 = self.coef
+                    x = c0 + s * (c1 + s * (c2 + s * (c3 + s * (c4 + s * c5))))
+                    lo, hi = self.cfg_lo, self.cfg_hi
+                    self.ref = lo if x < lo else hi if x > hi else x
+            self.backend.set_desired_position(self.ref / self.tpd)
+        elif mode == _VELOCITY:
             dt = _clamp(now - (self.last_now if self.last_now is not None else now), 0.0, 10 * CONTROL_PERIOD)
             if self.acc > 0:
                 dv = _clamp(self.vel_target - self.vel, -self.acc * dt, self.acc * dt)

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import logging
 import math
+import struct
 import threading
 import time
 import warnings
@@ -59,6 +60,11 @@ MIN_COMMAND_INTERVAL = 0.080  # s between POSITION_MOVEs to one joint before the
 SPEED_WINDOW = 0.05  # clock s that encoder_speeds() averages over: reception stamps jitter by ms
 RATE_WINDOW = 0.5  # robot s over which a board's POSITION broadcasts are counted (address conflicts)
 ADDRESS_CONFLICT_RATE = 1.6  # broadcasts above this many times the board's rate: two senders, one address
+# The receive path's constants, looked up once: ~400 POSITION broadcasts arrive per robot second.
+_PERIODIC_MC, _POLLING_MC, _BOOTLOADER = p.MsgClass.PERIODIC_MC, p.MsgClass.POLLING_MC, p.MsgClass.BOOTLOADER
+_POSITION, _STATUS = p.Periodic.POSITION, p.Periodic.STATUS
+_POSITION_LEN = p.PERIODIC[p.Periodic.POSITION].length
+_POSITION_UNPACK = struct.Struct("<" + "".join(c for _, c in p.PERIODIC[p.Periodic.POSITION].fields)).unpack_from
 
 
 class MotionControlError(RuntimeError):
@@ -169,7 +175,10 @@ class _BusListener(can.Listener):
                 listener(msg)
             except Exception:  # one part's bug must not deafen the others
                 log.exception("CAN listener failed on %s", msg)
-        if p.from_board(msg):
+        aid = msg.arbitration_id
+        if (  # p.from_board(msg), inlined: every received frame passes here
+            not (msg.is_extended_id or msg.is_error_frame) and 0 <= aid <= p.MAX_ID and (aid >> 4) & 0xF != p.HOST
+        ):
             for clock in self.clocks:
                 clock.count(received=1)
 
@@ -276,22 +285,28 @@ class MotionControl:
     # ------------------------------------------------------------ receiving
 
     def _on_message(self, msg: can.Message) -> None:
-        if not p.standard(msg):
+        aid = msg.arbitration_id
+        if msg.is_extended_id or msg.is_error_frame or not 0 <= aid <= p.MAX_ID:  # not p.standard(msg)
             return
-        cls, src, low = p.parse_id(msg.arbitration_id)
+        cls, low = aid >> 8, aid & 0xF
         try:
-            if cls == p.MsgClass.PERIODIC_MC:
-                if low == p.Periodic.POSITION:
-                    self._on_position(msg.timestamp, *p.decode_position(msg))
-                elif low == p.Periodic.STATUS:
+            if cls == _PERIODIC_MC:
+                if low == _POSITION:
+                    data = msg.data
+                    if len(data) == _POSITION_LEN and not msg.is_remote_frame:
+                        # What p.decode_position returns for a well-formed frame, without its dict.
+                        self._on_position(msg.timestamp, (aid >> 4) & 0xF, *_POSITION_UNPACK(data, 0))
+                    else:
+                        self._on_position(msg.timestamp, *p.decode_position(msg))  # raises what is wrong
+                elif low == _STATUS:
                     self._on_status(*p.decode_status(msg))
                 return
-            if cls == p.MsgClass.POLLING_MC and low == p.HOST:
+            if cls == _POLLING_MC and low == p.HOST:
                 rep = p.decode_reply(msg)
                 key = (rep.src, rep.head)
                 with self._cond:
                     self._replies[key] = (self._replies.get(key, (0, None))[0] + 1, rep)
-            elif cls == p.MsgClass.BOOTLOADER and low == p.HOST:
+            elif cls == _BOOTLOADER and low == p.HOST:
                 info = p.decode_discovery_reply(msg)
                 with self._cond:
                     self._found[info.address] = info

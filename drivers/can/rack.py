@@ -92,7 +92,8 @@ class CardRack:
     def tick(self, now: float) -> None:
         """Route received frames, step every card (with `skip_still`: every card that needs it), send what
         they emit."""
-        out = self._receive(now, 0.0)
+        # Nothing arrived and nothing to call, the common case every ms, skips `_receive`.
+        out = self._receive(now, 0.0) if self._calls or self._rx_empty is None or not self._rx_empty() else []
         if not self.skip_still:
             for card in self.cards:
                 out.extend((card, m) for m in card.tick(now))
@@ -101,10 +102,13 @@ class CardRack:
             for i, card in enumerate(self.cards):
                 if now < quiet[i] and i not in touched and not getattr(card, "_status_dirty", True):
                     continue
-                out.extend((card, m) for m in card.tick(now))
+                sent = card.tick(now)
+                if sent:  # most steps send nothing
+                    out.extend((card, m) for m in sent)
                 quiet[i] = quiet_until(card, now)
             touched.clear()
-        self._send(out, now)
+        if out:
+            self._send(out, now)
 
     def next_step(self) -> float:
         """The earliest robot time a card needs a control step (`skip_still`; else -inf: every tick)."""
