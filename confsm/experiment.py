@@ -8,8 +8,9 @@ untrained state, recorded before any step so that figures can start from it.
 Stages (`TaskConfig.after`, the paper's iCub order): a task after another learns in the next E
 epochs, so a run has E per stage. While one stage explores, the tasks of earlier stages run as
 servos toward their goals and later ones hold or babble, in threads beside it, nothing recorded.
+Those threads are `confsm/task_loop.py`'s.
 
-The run folder (`out_dir`):
+The run folder (`out_dir`, written through `confsm/run_writer.py`):
 - `config.yaml`: the config used;
 - `samples.sqlite`: every step, committed as it is taken (`confsm/store.py`);
 - `checkpoints/epoch_NNN.pt`: weights, confidences, RNG states and the run's history, per epoch;
@@ -22,7 +23,7 @@ The run folder (`out_dir`):
   (`<task>.control`, `<task>.prediction`: epochs x grid; `<task>.epochs`, its own epochs);
 - the figures (`confsm/figures.py`).
 
-Resume (`resume=True`): the last checkpoint is loaded, the samples stored after it are replayed
+Resume (`resume=True`, `confsm/resume.py`): the last checkpoint is loaded, the samples stored after it are replayed
 (their confidence updates are re-applied from the stored errors, so C is as it was) and the
 interrupted epoch goes on from the number of steps already stored. The exploration RNG continues
 from the checkpoint, so a resumed run is not step-for-step identical to an uninterrupted one.
@@ -30,46 +31,23 @@ from the checkpoint, so a resumed run is not step-for-step identical to an unint
 
 from __future__ import annotations
 
-import fcntl
-import io
-import json
 import math
-import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-import yaml
 
 from confsm.config import ExperimentConfig
 from confsm.env import Environment, FreeThreads, TaskThreads
 from confsm.learner import TaskLearner
 from confsm.progress import Progress
+from confsm.resume import restore
 from confsm.robot_watch import RobotWatch
-from confsm.run_folder import (
-    CHECKPOINTS,
-    CONFIDENCE,
-    CONFIG,
-    LOCK,
-    METRICS,
-    RESUMABLE,
-    STORE,
-    RunFolderError,
-    same_run,
-)
-from confsm.store import (
-    SampleStore,
-    atomic_write_bytes,
-    checkpoint_path,
-    latest_checkpoint,
-    load_checkpoint,
-    save_checkpoint,
-)
-from drivers import config as _config
+from confsm.run_writer import RunFolder
+from confsm.task_loop import TaskLoop
 
 Evaluator = Callable[[TaskLearner, Environment, int], Mapping[str, Any]]
 
@@ -114,7 +92,9 @@ class _Run:
                     f"task {name}: environment has state {env.state_dim}-D and motor {env.motor_dim}-D, "
                     f"the config {t.state_dim}-D and {t.motor_dim}-D"
                 )
-        self.cfg, self.envs, self.out, self.threads, self.robot = cfg, envs, Path(out_dir), threads, robot
+        self.cfg, self.envs, self.robot = cfg, envs, robot
+        self.folder = RunFolder(out_dir)
+        self.out = self.folder.out
         self.progress = Progress(progress)
         self.evaluators = list(evaluators)
         self.learners = make_learners(cfg)
@@ -125,180 +105,31 @@ class _Run:
         self.snapshots: dict[str, dict[str, list]] = {
             n: {"epochs": [], "control": [], "prediction": []} for n in cfg.tasks
         }
-        self.store: SampleStore | None = None
-        self.lock = None  # the open run-folder lock file
-        self.home = {n: env.joint_positions() for n, env in envs.items()}  # the pose the run started from
+        self.tasks = TaskLoop(cfg, self.learners, envs, threads, self.progress, robot)
 
-    # --- start or resume ---------------------------------------------------------------------
     def open(self, resume: bool) -> tuple[int, dict[str, int]]:
         """Returns the first epoch to run and, per task, the steps of it already stored."""
-        (self.out / CHECKPOINTS).mkdir(parents=True, exist_ok=True)
-        # One writer per run folder: a second process resuming the same run would interleave its steps.
-        self.lock = open(self.out / LOCK, "w")  # noqa: SIM115 (held for the run's life)
-        try:
-            fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise RuntimeError(f"{self.out} is in use by another process") from None
-        cfg_file = self.out / CONFIG
-        ckpt = latest_checkpoint(self.out / CHECKPOINTS) if resume else None
-        store_exists = (self.out / STORE).exists()
-        if not resume and (store_exists or latest_checkpoint(self.out / CHECKPOINTS)):
-            raise FileExistsError(f"{self.out} already holds a run: resume it or choose another folder")
-        mine = _config.to_dict(self.cfg)
-        if ckpt is not None and cfg_file.exists():
-            saved = yaml.safe_load(cfg_file.read_text())
-            if same_run(saved) != same_run(mine):
-                raise RunFolderError(f"{cfg_file} differs from this config (only {RESUMABLE} may change on resume)")
-        # Nothing is written before the checkpoint and the store are known to be this run's.
-        state = load_checkpoint(ckpt) if ckpt is not None else None
-        self.store = SampleStore(self.out / STORE)
-        if state is None:
-            atomic_write_bytes(cfg_file, yaml.safe_dump(mine, sort_keys=False).encode())
-            self.store.delete_after(-1)  # a run killed before its first checkpoint took no steps
+        done_epoch = self.folder.open(self.cfg, resume)
+        if done_epoch is None:
             return 0, {n: 0 for n in self.learners}
-        done_epoch = self._check_checkpoint(ckpt, state)
+        state, store = self.folder.state, self.folder.store
         torch.set_rng_state(state["torch_rng"])
         self.metrics = list(state["history"]["metrics"])
         self.snapshots = {n: {k: list(v) for k, v in snap.items()} for n, snap in state["history"]["snapshots"].items()}
-        started = {}
-        for name, learner in self.learners.items():
-            learner.load_state_dict(state["tasks"][name])
-            learner.start_epoch()
-            for rec in self.store.records(name):
-                if rec.epoch <= done_epoch:
-                    learner.add_sample(rec)
-                else:
-                    learner.apply(rec)  # replay: confidence, coverage, give-up counts, epoch counters
-            kept = self.store.count(name) - learner.epoch_stats["steps"]
-            if kept != state["tasks"][name]["total_steps"]:
-                raise RunFolderError(
-                    f"{self.out / STORE}: task {name} has {kept} steps up to epoch {done_epoch}, "
-                    f"its checkpoint counted {state['tasks'][name]['total_steps']}"
-                )
-            started[name] = learner.epoch_stats["steps"]
-        atomic_write_bytes(cfg_file, yaml.safe_dump(mine, sort_keys=False).encode())
-        self._write_metrics()
+        started = restore(self.learners, store, state, done_epoch, store.path)
+        self.folder.write_config()
+        self.folder.write_metrics(self.metrics)
         self.progress.line(
             f"resumed {self.out} after epoch {done_epoch}: "
             + ", ".join(f"{n} {k} steps of epoch {done_epoch + 1} replayed" for n, k in started.items())
         )
-        stored = self.store.robots()
+        stored = store.robots()
         if self.robot is not None and stored and stored[-1] != self.robot.instance:
             self.progress.line(
                 f"resumed onto a new instance of robot {self.robot.robot}: {self.robot.instance} "
                 f"(the stored samples came from {', '.join(str(r) for r in stored)})"
             )
         return done_epoch + 1, started
-
-    def _check_checkpoint(self, path: Path, state: dict) -> int:
-        """The checkpoint's epoch, once it is the one its file name says and was saved with the samples
-        the store holds up to it (a checkpoint without a digest predates them: its epoch alone is checked)."""
-        epoch = int(path.stem.rsplit("_", 1)[1])
-        if int(state["epoch"]) != epoch:
-            raise RunFolderError(f"{path}: holds epoch {state['epoch']}, its name says epoch {epoch}")
-        digest = state.get("store_digest")
-        if digest is not None and digest != self.store.digest(epoch):
-            raise RunFolderError(
-                f"{path}: saved with other samples than {self.out / STORE} holds up to epoch {epoch} (store digest)"
-            )
-        return epoch
-
-    # --- one epoch ---------------------------------------------------------------------------
-    def learning(self, epoch: int) -> list[str]:
-        """The tasks that explore and learn in run epoch `epoch` (those of its stage; none at epoch 0)."""
-        return [n for n in self.learners if self.cfg.task_epoch(n, epoch) not in (None, 0)]
-
-    def side_tasks(self, epoch: int) -> dict[str, str]:
-        """{task: "servo" | "babble"}: what the tasks outside this epoch's stage do while it explores."""
-        learning = self.learning(epoch)
-        if not learning:
-            return {}
-        stage, out = self.cfg.stage(learning[0]), {}
-        for name, t in self.cfg.tasks.items():
-            if self.cfg.stage(name) < stage:
-                out[name] = "servo"
-            elif self.cfg.stage(name) > stage and t.waiting == "babble":
-                out[name] = "babble"
-        return out
-
-    def homing(self, name: str) -> Callable[[np.ndarray | None], np.ndarray | None]:
-        """`seen(s)` for one task's loop: after `home_after_lost` unseen states in a row it moves the
-        task's joints home and returns the state observed there, else it returns `s`."""
-        n, env, lost = self.cfg.tasks[name].home_after_lost, self.envs[name], [0]
-
-        def seen(s: np.ndarray | None) -> np.ndarray | None:
-            lost[0] = 0 if s is not None else lost[0] + 1
-            if not n or lost[0] < n:
-                return s
-            lost[0] = 0
-            env.move_to(self.home[name])
-            return env.observe()
-
-        return seen
-
-    def explore(self, epoch: int, started: dict[str, int]) -> None:
-        def run(name: str) -> None:
-            learner, env, seen = self.learners[name], self.envs[name], self.homing(name)
-            k_total = self.cfg.steps(name)
-            s = env.observe()
-            for step in range(started[name], k_total):
-                choice = learner.choose(s)
-                tr = env.step(choice.u)
-                rec = learner.make_record(tr, choice, epoch, step)
-                if self.robot is not None:
-                    self.robot.check()  # a step of a robot that vanished is not stored
-                    rec.robot = self.robot.instance
-                learner.apply(rec)
-                self.store.add(rec)
-                s = seen(tr.s_next)
-                st = learner.epoch_stats
-                self.progress.live(
-                    f"epoch {epoch}/{self.cfg.total_epochs} {name} step {step + 1}/{k_total} "
-                    f"S-space {st['s_space'] / st['steps']:.0%} C {learner.control.mean():.3f}"
-                )
-
-        done = threading.Event()
-
-        def side(name: str, how: str) -> None:
-            """Servo toward the goal, or babble, unrecorded, until the learning tasks are done."""
-            learner, env = self.learners[name], self.envs[name]
-            seen = self.homing(name) if how == "servo" else (lambda s: s)  # babbling is free to roam
-            s = env.observe()
-            while not done.is_set():
-                s = seen(env.step(learner.servo_command(s) if how == "servo" else learner.explorer.u_space()).s_next)
-
-        names = [n for n in self.learning(epoch) if started[n] < self.cfg.steps(n)]
-        sides = self.side_tasks(epoch) if names else {}
-        if len(names) == 1 and not sides:
-            run(names[0])
-            return
-        if not names:
-            return
-        order = {n: f"{i:03d}" for i, n in enumerate(self.cfg.tasks)}  # the turn order of a lockstep robot
-        left, lock = [len(names)], threading.Lock()
-
-        def learning(name: str) -> None:
-            with self.threads.participant(order[name]):
-                try:
-                    run(name)
-                except BaseException:
-                    done.set()
-                    raise
-                with lock:  # the last one ends the side tasks while it still has its turn: a fixed step
-                    left[0] -= 1
-                    if not left[0]:
-                        done.set()
-
-        def serving(name: str, how: str) -> None:
-            with self.threads.participant(order[name]):
-                side(name, how)
-
-        workers = len(names) + len(sides)
-        with self.threads.fork(workers), ThreadPoolExecutor(workers, thread_name_prefix="confsm-task") as pool:
-            futures = [pool.submit(serving, n, how) for n, how in sides.items()]
-            futures += [pool.submit(learning, n) for n in names]
-            for f in futures:
-                f.result()  # re-raises a task's error
 
     def evaluate(self, epoch: int) -> dict[str, dict]:
         """The evaluators' results for the tasks of this epoch's stage, called with each task's own epoch."""
@@ -341,35 +172,17 @@ class _Run:
             snap["prediction"].append(torch.from_numpy(learner.prediction.values.copy()))
         line = _plain(line)
         self.metrics.append(line)
-        save_checkpoint(
-            checkpoint_path(self.out / CHECKPOINTS, epoch),
+        self.folder.save_checkpoint(
+            epoch,
             {
-                "epoch": epoch,
                 "tasks": {n: lr.state_dict() for n, lr in self.learners.items()},
                 "torch_rng": torch.get_rng_state(),
                 "history": {"metrics": self.metrics, "snapshots": self.snapshots},
-                "store_digest": self.store.digest(epoch),
             },
         )
-        self._write_metrics()
-        self._write_confidence()
+        self.folder.write_metrics(self.metrics)
+        self.folder.write_confidence(self.snapshots)
         return line
-
-    def _write_metrics(self) -> None:
-        text = "".join(json.dumps(m) + "\n" for m in self.metrics)
-        atomic_write_bytes(self.out / METRICS, text.encode())
-
-    def _write_confidence(self) -> None:
-        arrays = {}
-        for name, snap in self.snapshots.items():
-            if not snap["epochs"]:
-                continue  # a later stage's task, not started yet
-            arrays[f"{name}.epochs"] = np.asarray(snap["epochs"])
-            arrays[f"{name}.control"] = np.stack([t.numpy() for t in snap["control"]])
-            arrays[f"{name}.prediction"] = np.stack([t.numpy() for t in snap["prediction"]])
-        buf = io.BytesIO()
-        np.savez(buf, **arrays)
-        atomic_write_bytes(self.out / CONFIDENCE, buf.getvalue())
 
     def report(self, line: dict) -> None:
         for name, m in line["tasks"].items():
@@ -421,11 +234,11 @@ def run_experiment(
                 for learner in run.learners.values():
                     learner.start_epoch()
             t0 = time.perf_counter()
-            run.explore(epoch, started)
+            run.tasks.explore(epoch, started, run.folder.store)
             started = {n: 0 for n in started}
             t1 = time.perf_counter()
             learn_s = {}
-            for name in run.learning(epoch):
+            for name in run.tasks.learning(epoch):
                 t = time.perf_counter()
                 run.learners[name].learn(cfg.iterations)
                 learn_s[name] = time.perf_counter() - t
@@ -441,7 +254,4 @@ def run_experiment(
         raise
     finally:
         torch.set_num_threads(torch_threads)
-        if run.store is not None:
-            run.store.close()
-        if run.lock is not None:
-            run.lock.close()
+        run.folder.close()

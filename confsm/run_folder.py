@@ -1,4 +1,4 @@
-"""A run folder's file names, and the readers of what a run wrote there (`confsm/experiment.py` writes them).
+"""A run folder's file names, and the readers of what a run wrote there (`confsm/run_writer.py` writes them).
 
 - `config.yaml` (`CONFIG`): the experiment config the run used;
 - `samples.sqlite` (`STORE`): every step (`confsm/store.py`);
