@@ -33,6 +33,7 @@ from __future__ import annotations
 import collections
 import logging
 import math
+import struct
 from collections.abc import Callable, Iterable
 
 import can
@@ -54,6 +55,8 @@ _STATUS_BIT = p.policy_bit(p.Periodic.STATUS)
 _SETTABLE_MODES = frozenset({p.ControlMode.IDLE, p.ControlMode.POSITION, p.ControlMode.VELOCITY})
 _DRIVEN_MODES = frozenset({p.ControlMode.POSITION, p.ControlMode.VELOCITY})
 _POSITION, _VELOCITY = p.ControlMode.POSITION, p.ControlMode.VELOCITY  # looked up every ms
+# p.encode_position's payload without its per-frame checks (the ticks are saturated to int32 here).
+_POSITION_PACK = struct.Struct("<" + "".join(c for _, c in p.PERIODIC[p.Periodic.POSITION].fields)).pack
 
 
 def _clamp(x: float, lo: float, hi: float) -> float:
@@ -239,6 +242,7 @@ class MotorCard:
         self.ignored: collections.Counter[str] = collections.Counter()  # valid commands not accepted now
         self._status_dirty = True  # the first tick announces the boot state
         self._next_position: float | None = None
+        self._position_id = p.make_id(p.MsgClass.PERIODIC_MC, address, p.Periodic.POSITION)
         self._next_status = 0.0
         self._handlers: dict[p.Cmd, Callable[[_Axis, p.Polling, float], dict[str, int] | None]] = {
             p.Cmd.GET_CONTROL_MODE: lambda ax, r, now: {"mode": ax.mode},
@@ -395,7 +399,10 @@ class MotorCard:
                     ax.meas_speed = (exact - ax.sample[1]) / (now - ax.sample[0])
                 ax.sample = (now, exact)
             if self.policy & _POSITION_BIT:
-                out.append(p.encode_position(self.address, ticks[0], ticks[1]))
+                # p.encode_position(self.address, *ticks), built directly: 200 frames per robot second.
+                out.append(
+                    can.Message(arbitration_id=self._position_id, data=_POSITION_PACK(*ticks), is_extended_id=False)
+                )
             self._next_position += p.POSITION_PERIOD
             if self._next_position <= now:  # fell behind (a paused clock): restart the grid
                 self._next_position = now + p.POSITION_PERIOD
