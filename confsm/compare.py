@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from confsm.compose import split_overrides
-from confsm.run_folder import read_config, read_metrics
+from confsm.run_folder import CONFIG, read_config, read_metrics
 from confsm.runners import CliRunner, InProcessRunner, Runner, RunSpec, open_executor, run_one
 from confsm.state_space import state_unit
 from confsm.stats import aggregate, curve, samples_to_threshold, sign_flip_test
@@ -204,8 +204,7 @@ def analyse(specs: Sequence[RunSpec], ref: str, budget_epoch: int | None = None)
         curves = {k: {a: aggregate(runs, task, k) for a, runs in by_arm.items()} for k, _, _ in METRICS}
         primary = primary_metric(curves, ref)
         r = curves[primary].get(ref)
-        ref_run = next(s.out for s in specs if s.arm == ref)
-        tr: dict[str, Any] = {"curves": curves, "primary": primary, "unit": state_unit(read_config(ref_run), task)}
+        tr: dict[str, Any] = {"curves": curves, "primary": primary, "unit": _unit(specs, ref, task)}
         if r is not None and r["mean"][-1] is not None:
             # On the mean curves (as asked), and on the median curves: one bad seed can drag a mean.
             for stat in ("mean", "median"):
@@ -262,6 +261,12 @@ def analyse(specs: Sequence[RunSpec], ref: str, budget_epoch: int | None = None)
     return res
 
 
+def _unit(specs: Sequence[RunSpec], ref: str, task: str) -> str | None:
+    """The unit of the task's errors, from the reference's first run folder (None: it has no config.yaml)."""
+    run = next(s.out for s in specs if s.arm == ref)
+    return state_unit(read_config(run), task) if (Path(run) / CONFIG).exists() else None
+
+
 def _plot_curves(res: dict[str, Any], out: Path) -> list[Path]:
     import matplotlib
 
@@ -285,7 +290,7 @@ def _plot_curves(res: dict[str, Any], out: Path) -> list[Path]:
             if lower:
                 ax.set_yscale("log")
             ax.set_xlabel("samples (exploration steps)")
-            ax.set_ylabel(tr["unit"] if key.endswith("_error") else "0 to 1")
+            ax.set_ylabel((tr["unit"] or "error") if key.endswith("_error") else "0 to 1")
             ax.set_title(f"{task}: {title}\nmean over seeds, bands: +-1 sd and min-max", fontsize=9)
             ax.legend(fontsize=7)
             fig.tight_layout()
