@@ -51,6 +51,7 @@ import can
 import numpy as np
 
 from drivers.can import protocol as p
+from drivers.can.bus import rx_empty
 from drivers.can.config import JointConfig
 from drivers.clock import ClockTimeout, RobotTime, WallClock
 
@@ -60,6 +61,7 @@ MIN_COMMAND_INTERVAL = 0.080  # s between POSITION_MOVEs to one joint before the
 SPEED_WINDOW = 0.05  # clock s that encoder_speeds() averages over: reception stamps jitter by ms
 RATE_WINDOW = 0.5  # robot s over which a board's POSITION broadcasts are counted (address conflicts)
 ADDRESS_CONFLICT_RATE = 1.6  # broadcasts above this many times the board's rate: two senders, one address
+MAX_UNCOUNTED = 64  # frames from the boards the host processed before its clocks hear of them, at most
 # The receive path's constants, looked up once: ~400 POSITION broadcasts arrive per robot second.
 _PERIODIC_MC, _POLLING_MC, _BOOTLOADER = p.MsgClass.PERIODIC_MC, p.MsgClass.POLLING_MC, p.MsgClass.BOOTLOADER
 _POSITION, _STATUS = p.Periodic.POSITION, p.Periodic.STATUS
@@ -145,6 +147,10 @@ class _BusListener(can.Listener):
         self.bus = bus
         self.listeners: list[Callable[[can.Message], None]] = []
         self.clocks: list[RobotTime] = []
+        # Frames from the boards are counted once per burst (when the receive queue is empty, where the bus
+        # can tell): one clock call, not one per frame; only the notifier's thread touches `_uncounted`.
+        self._rx_empty = rx_empty(bus)
+        self._uncounted = 0
         self.notifier = can.Notifier(bus, [], timeout=0.05)
         self.notifier.add_listener(self)  # once `notifier` is set: on_error uses it
 
@@ -179,8 +185,11 @@ class _BusListener(can.Listener):
         if (  # p.from_board(msg), inlined: every received frame passes here
             not (msg.is_extended_id or msg.is_error_frame) and 0 <= aid <= p.MAX_ID and (aid >> 4) & 0xF != p.HOST
         ):
-            for clock in self.clocks:
-                clock.count(received=1)
+            self._uncounted += 1
+            if self._rx_empty is None or self._uncounted >= MAX_UNCOUNTED or self._rx_empty():
+                n, self._uncounted = self._uncounted, 0
+                for clock in self.clocks:
+                    clock.count(received=n)
 
     def on_error(self, exc: Exception) -> None:
         """The bus was shut down under us: stop receiving (the next attach on this bus starts afresh)."""
