@@ -23,6 +23,7 @@ import contextlib
 import json
 import logging
 import math
+import random
 import struct
 import threading
 import time
@@ -161,6 +162,8 @@ class CameraPublisher:
     """Publishes one camera's frames on `<robot>/cam/<name>/image` and answers `<robot>/cam/<name>/info`.
 
     Congestion control is DROP: a slow subscriber loses frames, it never blocks the camera.
+    With `cfg.drop` > 0 (fault injection) that share of frames is lost here, seeded by `cfg.drop_seed`:
+    a lost frame takes its sequence number (subscribers see the gap) and is counted in `dropped`.
     The session belongs to the caller; `close()` undeclares what this object declared.
     """
 
@@ -171,6 +174,8 @@ class CameraPublisher:
         self.info = CameraInfo.from_config(cfg)
         self._seq = 0
         self._lock = threading.Lock()
+        self._drops = random.Random(cfg.drop_seed)
+        self.dropped = 0
         # One reused buffer for raw frames: Zenoh copies a bytearray when it is put, and that copy is
         # much cheaper than putting a fresh `bytes` per frame (a new large allocation each time).
         self._buf = bytearray(HEADER_SIZE + cfg.width * cfg.height * 3)
@@ -196,13 +201,17 @@ class CameraPublisher:
         return self._pub.matching_status.matching
 
     def publish(self, rgb: np.ndarray, stamp: float) -> int:
-        """Send one HxWx3 uint8 RGB frame captured at `stamp` (robot clock); returns its sequence number."""
+        """Send one HxWx3 uint8 RGB frame captured at `stamp` (robot clock); returns its sequence number (a
+        dropped frame has one too)."""
         cfg = self.cfg
         rendered_in_place = rgb is self._pixels  # our own buffer: shape and dtype are right, skip the check
         if not rendered_in_place:
             _check_rgb(rgb, cfg.width, cfg.height)
         with self._lock:
             self._seq += 1
+            if cfg.drop and self._drops.random() < cfg.drop:
+                self.dropped += 1
+                return self._seq
             if cfg.encoding == "rgb8":
                 n = self._pixels.nbytes
                 _HEADER.pack_into(
@@ -216,6 +225,14 @@ class CameraPublisher:
             return self._seq
 
     def close(self) -> None:
+        if self.cfg.drop:
+            log.info(
+                "%s: %d of %d frames dropped (drop %g)",
+                image_key(self.robot, self.name),
+                self.dropped,
+                self._seq,
+                self.cfg.drop,
+            )
         self._queryable.undeclare()
         self._pub.undeclare()
 

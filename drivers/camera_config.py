@@ -23,10 +23,16 @@ class CameraConfig:
     # a V4L2 path (/dev/video0), a GStreamer pipeline (ending in `appsink`) or a video file (played in a
     # loop at rate_hz). None: nothing captures it here (a simulator renders it, or another process publishes).
     source: int | str | None = None
+    # Fault injection: the share of frames the publisher loses (each drawn from a stream seeded with
+    # `drop_seed`, so a run replays the same losses), as a lossy link or a camera skipping frames would.
+    drop: float = 0.0
+    drop_seed: int = 0
 
     def validate(self) -> None:
         if self.width <= 0 or self.height <= 0 or self.rate_hz <= 0:
             raise ValueError("positive width, height and rate_hz")
+        if not 0.0 <= self.drop < 1.0:
+            raise ValueError("drop: a share of frames lost, 0 <= drop < 1")
         if isinstance(self.source, str) and not self.source.strip():
             raise ValueError("source: a device index, a device path, a GStreamer pipeline or a file, or null")
 

@@ -378,3 +378,40 @@ def test_the_first_info_answer_becomes_what_frames_are_checked_against(session, 
         assert sub.expected is None
         info = sub.info(timeout=20)
         assert sub.expected == info and (info.width, info.height) == (W, H)
+
+
+def _publish_counting_drops(pub: CameraPublisher, n: int) -> list[int]:
+    """Publish `n` frames; the sequence numbers of those the publisher dropped."""
+    lost = []
+    for i in range(n):
+        before = pub.dropped
+        seq = pub.publish(pattern(i, pub.cfg.width, pub.cfg.height), float(i + 1))
+        if pub.dropped > before:
+            lost.append(seq)
+    return lost
+
+
+def test_a_seeded_drop_loses_that_share_of_frames_and_the_subscriber_sees_the_gaps(session):
+    """Camera drop-outs (issue #13 point 3): `drop: 0.1` loses about 10 % of the frames, the same ones for
+    one seed; the lost frames never reach a subscriber, the rest arrive with their own sequence numbers."""
+    n, rate = 2000, 0.1
+    cfg = CameraConfig(width=4, height=3, drop=rate, drop_seed=7)
+    got: list[int] = []
+    with (
+        CameraPublisher(session, ROBOT, "lossy", cfg) as pub,
+        CameraSubscriber(session, ROBOT, "lossy", on_frame=lambda f: got.append(f.seq)) as sub,
+    ):
+        wait_until(lambda: pub.subscribed)
+        lost = _publish_counting_drops(pub, n)
+        wait_until(lambda: sub.received >= n - len(lost))
+    sd = (n * rate * (1 - rate)) ** 0.5
+    assert abs(len(lost) - n * rate) < 4 * sd  # binomial(2000, 0.1): 200 +- 13.4
+    assert pub.dropped == len(lost)
+    gone = set(lost)
+    assert got == [s for s in range(1, n + 1) if s not in gone]
+    with CameraPublisher(session, ROBOT, "lossy2", cfg) as again:
+        assert _publish_counting_drops(again, n) == lost  # one seed, the same frames lost
+    with CameraPublisher(session, ROBOT, "lossy3", CameraConfig(width=4, height=3, drop=rate, drop_seed=8)) as other:
+        assert _publish_counting_drops(other, n) != lost
+    with pytest.raises(ValueError, match="drop"):
+        CameraConfig(drop=1.0).validate()

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import sqlite3
 import subprocess
 import sys
@@ -363,38 +364,102 @@ def test_error_is_a_motion_control_error():
 # ---------------------------------------------------------------- the embedded run through a lossy bus
 
 
-def test_embedded_james_run_completes_at_2_percent_loss_and_stores_no_unconfirmed_step_as_valid(tmp_path):
-    """`confsm run` with the robot's bus behind `faulty` (2 % of every frame either side sends lost; the
-    simulator free-running: the lockstep frame barrier assumes a lossless bus)."""
+# 10 learning steps, held-out evaluations at epochs 0 and 1 only, the simulator free-running.
+EMBEDDED = ["epochs=1", "steps_per_epoch=10", "iterations=5", "tasks.reach.evaluation.every=100", "robot.sim.sync=free"]
+SHORT_EVALUATION = "tasks.reach.evaluation.steps=1"  # 16 x (1 + 1) moves per evaluation, not 16 x 11
+LOSSY_BUS = [
+    "robot.can.bus.interface=faulty",
+    "robot.can.bus.wrapped={interface: virtual, channel: james}",
+    "robot.can.bus.apply_to=send",
+]
+NOT_CONFIRMED = re.compile(r"step at robot time (\d+\.\d{3}) not confirmed \(stored invalid\)")
+
+
+def _embedded_run(out: Path, sets: list[str]) -> tuple[subprocess.CompletedProcess, list[dict]]:
+    """`confsm run` of the James experiment with `sets`; the process and its stored rows."""
     root = Path(__file__).resolve().parents[1]
-    out = tmp_path / "run"
-    sets = [
-        "epochs=1",
-        "steps_per_epoch=10",
-        "iterations=5",
-        "tasks.reach.evaluation.every=100",
-        "robot.sim.sync=free",
-        "robot.can.bus.interface=faulty",
-        "robot.can.bus.wrapped={interface: virtual, channel: james}",
-        "robot.can.bus.drop=0.02",
-        "robot.can.bus.apply_to=send",
-        "robot.can.bus.seed=1",
-    ]
     cmd = [sys.executable, "-m", "confsm.cli", "run", "configs/experiments/james_active.yaml", "--out", str(out)]
     for s in sets:
         cmd += ["--set", s]
     env = {**os.environ, "MUJOCO_GL": "egl"}
-    p = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True, timeout=600)
-    assert p.returncode == 0, p.stderr[-3000:]
+    proc = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True, timeout=600)
+    if not (out / "samples.sqlite").exists():
+        return proc, []
     db = sqlite3.connect(out / "samples.sqlite")
-    rows = db.execute("SELECT u, s_next, valid FROM samples").fetchall()
+    db.row_factory = sqlite3.Row
+    rows = [dict(r) for r in db.execute("SELECT time, s, s_next, u, valid FROM samples ORDER BY id")]
     db.close()
+    return proc, rows
+
+
+def _nothing_wrong_stored(rows: list[dict]) -> None:
+    """Every stored displacement is a finite measure, and a row is valid exactly when both states were seen."""
+    for r in rows:
+        assert all(np.isfinite(json.loads(r["u"]))), r  # measured displacements, never NaN
+        assert bool(r["valid"]) == (r["s"] is not None and r["s_next"] is not None), r
+
+
+def test_embedded_james_run_completes_at_2_percent_loss_and_stores_no_unconfirmed_step_as_valid(tmp_path):
+    """`confsm run` with the robot's bus behind `faulty` (2 % of every frame either side sends lost; the
+    simulator free-running: the lockstep frame barrier assumes a lossless bus)."""
+    p, rows = _embedded_run(
+        tmp_path / "run",
+        [*EMBEDDED, *LOSSY_BUS, "robot.can.bus.drop=0.02", "robot.can.bus.seed=1"],
+    )
+    assert p.returncode == 0, p.stderr[-3000:]
     assert len(rows) == 10
-    for u, s_next, valid in rows:
-        assert all(np.isfinite(json.loads(u)))  # measured displacements, never NaN
-        assert bool(valid) == (s_next is not None)
+    for r in rows:
+        assert all(np.isfinite(json.loads(r["u"])))  # measured displacements, never NaN
+        assert bool(r["valid"]) == (r["s_next"] is not None)
     # A step the HAL could not confirm has s_next None, so it is stored valid=0 (checked above for every row).
     print(
-        f"embedded 2% loss: {sum(v for *_, v in rows)} of {len(rows)} steps valid, "
+        f"embedded 2% loss: {sum(r['valid'] for r in rows)} of {len(rows)} steps valid, "
         f"{p.stderr.count('not confirmed (stored invalid)')} moves not confirmed"
+    )
+
+
+def test_embedded_james_run_at_20_percent_loss_completes_with_unconfirmed_steps_invalid_or_stops_in_one_line(tmp_path):
+    """20 % of the frames either side sends lost: the run either completes, every step whose motion was not
+    confirmed stored invalid and said in its output, or stops with one `confsm:` line (exit 2 or 3, no
+    traceback); either way nothing wrong is stored."""
+    p, rows = _embedded_run(
+        tmp_path / "run",
+        [*EMBEDDED, SHORT_EVALUATION, *LOSSY_BUS, "robot.can.bus.drop=0.2", "robot.can.bus.seed=20"],
+    )
+    assert "Traceback" not in p.stderr, p.stderr[-3000:]
+    _nothing_wrong_stored(rows)
+    said = set(NOT_CONFIRMED.findall(p.stderr))  # robot times of the moves reported not confirmed
+    learning = [r for r in rows if f"{r['time']:.3f}" in said]
+    assert all(not r["valid"] for r in learning)  # every unconfirmed learning step stored invalid
+    if p.returncode == 0:
+        assert len(rows) == 10
+        outcome = "completed"
+    else:
+        assert p.returncode in (2, 3), p.stderr[-3000:]
+        last = p.stderr.strip().splitlines()[-1]
+        assert last.startswith("confsm: "), p.stderr[-3000:]
+        outcome = f"stopped (exit {p.returncode}: {last})"
+    print(
+        f"embedded 20% loss: {outcome}, {sum(r['valid'] for r in rows)} of {len(rows)} steps valid, "
+        f"{len(learning)} learning steps and {len(said) - len(learning)} held-out moves not confirmed"
+    )
+
+
+def test_embedded_james_run_with_10_percent_of_camera_frames_dropped_completes_and_stores_nothing_wrong(tmp_path):
+    """The eye camera loses 10 % of its frames (`drop: 0.1`, seeded): a step waits for the next frame after
+    its motion, so it is observed a frame later; one whose state was not seen is stored without it, invalid."""
+    p, rows = _embedded_run(
+        tmp_path / "run",
+        [*EMBEDDED, SHORT_EVALUATION, "robot.cameras.eye.drop=0.1", "robot.cameras.eye.drop_seed=1"],
+    )
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert len(rows) == 10
+    _nothing_wrong_stored(rows)
+    m = re.search(r"james/cam/eye/image: (\d+) of (\d+) frames dropped", p.stderr)
+    assert m, p.stderr[-3000:]
+    dropped, frames = int(m[1]), int(m[2])
+    assert dropped > 0
+    print(
+        f"camera 10% drop: {dropped} of {frames} frames dropped, "
+        f"{sum(r['valid'] for r in rows)} of {len(rows)} steps valid"
     )
