@@ -196,7 +196,9 @@ class SimBridge:
         return out
 
     def _images(self) -> int:
-        return sum(self.stats.frames.values())
+        """Frames put on the wire: the clock's count that a lockstep learner waits to receive (a frame the
+        publisher dropped, `CameraConfig.drop`, never arrives)."""
+        return sum(self.stats.frames.values()) - sum(pub.dropped for pub in self.cameras.values())
 
     def _publish_frame(self, name: str, pub: CameraPublisher) -> None:
         pub.publish(self.world.render(name, out=pub.buffer), self.epoch + self.world.time)  # in place: no copy

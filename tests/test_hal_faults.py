@@ -445,13 +445,16 @@ def test_embedded_james_run_at_20_percent_loss_completes_with_unconfirmed_steps_
     )
 
 
-def test_embedded_james_run_with_10_percent_of_camera_frames_dropped_completes_and_stores_nothing_wrong(tmp_path):
+@pytest.mark.parametrize("sync", ["free", "lockstep"])
+def test_embedded_james_run_with_10_percent_of_camera_frames_dropped_completes_and_stores_nothing_wrong(
+    tmp_path, sync: str
+):
     """The eye camera loses 10 % of its frames (`drop: 0.1`, seeded): a step waits for the next frame after
-    its motion, so it is observed a frame later; one whose state was not seen is stored without it, invalid."""
-    p, rows = _embedded_run(
-        tmp_path / "run",
-        [*EMBEDDED, SHORT_EVALUATION, "robot.cameras.eye.drop=0.1", "robot.cameras.eye.drop_seed=1"],
-    )
+    its motion, so it is observed a frame later; one whose state was not seen is stored without it, invalid.
+    In lockstep the clock counts only frames put on the wire, so its barrier never waits for a dropped one
+    (old code: a `... arrived within 1 s` warning and a 1 s stall per dropped frame)."""
+    sets = [*EMBEDDED[:-1], f"robot.sim.sync={sync}", SHORT_EVALUATION]
+    p, rows = _embedded_run(tmp_path / "run", [*sets, "robot.cameras.eye.drop=0.1", "robot.cameras.eye.drop_seed=1"])
     assert p.returncode == 0, p.stderr[-3000:]
     assert len(rows) == 10
     _nothing_wrong_stored(rows)
@@ -459,7 +462,8 @@ def test_embedded_james_run_with_10_percent_of_camera_frames_dropped_completes_a
     assert m, p.stderr[-3000:]
     dropped, frames = int(m[1]), int(m[2])
     assert dropped > 0
+    assert "arrived within" not in p.stderr, p.stderr[-3000:]  # no clock tick waited for a frame never sent
     print(
-        f"camera 10% drop: {dropped} of {frames} frames dropped, "
+        f"camera 10% drop ({sync}): {dropped} of {frames} frames dropped, "
         f"{sum(r['valid'] for r in rows)} of {len(rows)} steps valid"
     )
