@@ -3,7 +3,8 @@
     .venv/bin/python tools/reliability.py            # tests/test_hal_faults.py, then the table
     .venv/bin/python tools/reliability.py -k percent # only the loss-rate tests
 
-The loss-rate tests print one line each (`2% loss: {...}, retried {...}, frames dropped N`); this
+The loss-rate tests print one line each (`2% loss: {...}, retried {...}, frames dropped N`), the
+embedded runs one line each (`embedded 20% loss: completed, ...`, `camera 10% drop (free): ...`); this
 script runs them with `pytest -s`, reads those lines and writes the rows. It exits with pytest's status.
 """
 
@@ -21,6 +22,8 @@ LINE = re.compile(
     r"(?P<rate>\d+)% loss: (?P<got>\{.*?\}), retried (?P<retried>\{.*?\})(?:, frames dropped (?P<n>\d+))?"
 )
 
+EMBEDDED = re.compile(r"(?P<run>embedded \d+% loss|camera \d+% drop(?: \(\w+\))?): (?P<result>.*)$", re.M)
+
 
 def rows(output: str) -> list[str]:
     out = []
@@ -35,6 +38,11 @@ def rows(output: str) -> list[str]:
     return out
 
 
+def embedded_rows(output: str) -> list[str]:
+    """One row per embedded run: what it printed after its name."""
+    return [f"| {m['run']} | {m['result']} |" for m in EMBEDDED.finditer(output)]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("-k", default="", help="pytest -k expression")
@@ -47,6 +55,9 @@ def main() -> int:
     print('| loss | moves | confirmed | not confirmed | "done" off target | frames dropped | sent again |')
     print("|---|---|---|---|---|---|---|")
     for r in rows(run.stdout):
+        print(r)
+    print("\n| embedded run | result |\n|---|---|")
+    for r in embedded_rows(run.stdout):
         print(r)
     return run.returncode
 
