@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from drivers.config import ConfigError
+
 
 @dataclass
 class CameraConfig:
@@ -32,7 +34,7 @@ class CameraConfig:
         if self.width <= 0 or self.height <= 0 or self.rate_hz <= 0:
             raise ValueError("positive width, height and rate_hz")
         if not 0.0 <= self.drop < 1.0:
-            raise ValueError("drop: a share of frames lost, 0 <= drop < 1")
+            raise ConfigError("", "drop", "a share of frames lost, 0 <= drop < 1", self.drop)
         if isinstance(self.source, str) and not self.source.strip():
             raise ValueError("source: a device index, a device path, a GStreamer pipeline or a file, or null")
 
