@@ -1,7 +1,14 @@
 import os
+import signal
 
 # Renders on CPU-only machines; set before anything imports mujoco.
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+# A suite started as a background job (`cmd &` in a non-interactive shell) inherits SIGINT ignored, and so
+# would every process a test starts and then stops with SIGINT (`can.logger`, `confsm sim`): they would
+# never exit. A handled signal is reset to its default in a child, so handling it here gives them Ctrl-C.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 import pytest  # noqa: E402
 
