@@ -18,7 +18,9 @@ plus the simulated time.
 - `lockstep` (`drivers.lockstep`): the world holds still until every client waits, then advances
   to the earliest deadline or until it renders a frame a client waits for, and ticks the clock
   there; queries are answered at once, at the current robot time. A camera is rendered when due
-  while a client waits for it.
+  while a client waits for it. The frames the cards emit during an advance (stamped when emitted)
+  go onto the bus as one burst just before the tick: nobody can act on them earlier, and a host
+  taking them in while physics runs would trade the GIL with every `mj_step` (which releases it).
 """
 
 from __future__ import annotations
@@ -278,6 +280,7 @@ class SimBridge:
                 sync.wait(HOLD_WAIT)  # waits for a camera this robot does not have: only a timeout ends it
                 continue
             stopped = self._stop.is_set
+            rack.hold()  # this advance's frames, sent as one burst before the tick (module docstring)
             while world.ms < target and not stopped():
                 world.step_ms(self._quiet_ms(target))
                 rack.tick(world.time)
@@ -292,6 +295,7 @@ class SimBridge:
                         stats.skipped[name] += 1
                 if frame:
                     break
+            rack.flush()
             seq += 1
             self.clock.publish(self.epoch + world.time, seq, rack.frames_sent, self._images(), lockstep=True)
             ticked = time.monotonic()

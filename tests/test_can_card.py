@@ -475,6 +475,22 @@ def test_rack_sends_each_ticks_frames_in_one_send_many_call():
     assert len(bus.batches) == 1
 
 
+def test_rack_holds_an_advances_frames_and_sends_them_in_one_burst_with_their_stamps():
+    bus = BatchingBus([p.encode_request(2, p.Cmd.GET_CONTROL_MODE)])
+    rack = CardRack(bus, cards_for(rack_joints()))
+    rack.hold()
+    for ms in range(11):
+        rack.tick(ms / 1000)
+    assert bus.sent == [] and rack.frames_sent == 0  # nothing on the bus while held
+    rack.flush()
+    assert len(bus.batches) == 1 and rack.frames_sent == len(bus.sent)
+    card1_position = (p.MsgClass.PERIODIC_MC, 1, p.Periodic.POSITION)
+    positions = [m.timestamp for m in bus.sent if p.parse_id(m.arbitration_id) == card1_position]
+    assert positions == [0.0, 0.005, 0.01]  # each stamped when its card emitted it, in order
+    rack.tick(0.015)  # no longer held: this tick's broadcasts go at once
+    assert len(bus.batches) == 2
+
+
 def test_rack_counts_a_failed_send_many_on_every_card_that_sent():
     rack = CardRack(BatchingBus(fail_send=True), cards_for(rack_joints()))
     rack.tick(0.0)

@@ -74,6 +74,7 @@ class CardRack:
         self._send_many: Callable[[list[can.Message]], None] | None = getattr(bus, "send_many", None)
         self.frames_received = 0
         self.frames_sent = 0
+        self._held: list[tuple[MotorCard, can.Message]] | None = None  # `hold`: frames kept until `flush`
         self._by_address: dict[int, MotorCard] = {}
         for c in self.cards:
             if c.address in self._by_address:
@@ -148,6 +149,18 @@ class CardRack:
                     out.extend((card, m) for m in card.handle(msg, now))
         return out
 
+    def hold(self) -> None:
+        """Keep the frames the cards emit (stamped when emitted) until `flush`: a lockstep world advancing
+        while every client waits hands them over in one burst, as they would have arrived by then."""
+        if self._held is None:
+            self._held = []
+
+    def flush(self) -> None:
+        """Send the frames kept since `hold`, in order, and stop keeping them."""
+        held, self._held = self._held, None
+        if held:
+            self._put(held)
+
     def _send(self, out: list[tuple[MotorCard, can.Message]], now: float) -> None:
         """Send one tick's frames: in one `send_many` call where the bus batches, else frame by frame."""
         if not out:
@@ -155,6 +168,12 @@ class CardRack:
         stamp = self.epoch + now
         for _, msg in out:
             msg.timestamp = stamp
+        if self._held is not None:
+            self._held.extend(out)
+            return
+        self._put(out)
+
+    def _put(self, out: list[tuple[MotorCard, can.Message]]) -> None:
         if self._send_many is not None:
             try:
                 self._send_many([msg for _, msg in out])
