@@ -26,7 +26,7 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import TYPE_CHECKING, Any
 
 import can
 import numpy as np
@@ -35,6 +35,7 @@ from drivers import config as _config
 from drivers.camera import CameraSubscriber, Frame, encode_frame, image_key
 from drivers.can import protocol as p
 from drivers.clock import Tick, clock_key
+from drivers.teardown import Closing
 
 if TYPE_CHECKING:
     import zenoh
@@ -137,7 +138,7 @@ def _b64(data: bytes | bytearray | memoryview) -> str:
     return base64.b64encode(bytes(data)).decode("ascii")
 
 
-class McapLog:
+class McapLog(Closing):
     """A thread-safe MCAP writer of JSON messages (zstd chunks); `write(topic, schema, t, msg)`."""
 
     def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]] | None = None):
@@ -176,12 +177,6 @@ class McapLog:
             if not self._file.closed:
                 self._writer.finish()
                 self._file.close()
-
-    def __enter__(self) -> McapLog:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def robot_metadata(robot_cfg: RobotConfig) -> dict[str, dict[str, str]]:
@@ -242,10 +237,7 @@ def joint_angles(msg: can.Message, joints: dict[tuple[int, int], tuple[str, floa
     return board, [(j[0], ticks / j[1]) for ch, ticks in ((0, t0), (1, t1)) if (j := joints.get((board, ch)))]
 
 
-_Tap = TypeVar("_Tap", bound="RobotTap")
-
-
-class RobotTap(ABC):
+class RobotTap(Closing, ABC):
     """A robot's cameras (given a `session`) and CAN bus (given a `bus`, read on a thread), for a recorder or a
     view: a subclass says what to do with each camera frame and each CAN frame; `close()` stops both."""
 
@@ -285,12 +277,6 @@ class RobotTap(ABC):
             self._thread.join(5.0)
         for c in self._cams:
             c.close()
-
-    def __enter__(self: _Tap) -> _Tap:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 class RobotRecorder(RobotTap):

@@ -35,6 +35,7 @@ import zenoh
 
 from drivers.camera_config import CameraConfig
 from drivers.clock import RobotTime
+from drivers.teardown import Closing
 
 log = logging.getLogger(__name__)
 
@@ -158,7 +159,7 @@ def decode_frame(data: bytes) -> Frame:
     return Frame(seq, stamp, w, h, enc, decode_image(data, w, h, enc))
 
 
-class CameraPublisher:
+class CameraPublisher(Closing):
     """Publishes one camera's frames on `<robot>/cam/<name>/image` and answers `<robot>/cam/<name>/info`.
 
     Congestion control is DROP: a slow subscriber loses frames, it never blocks the camera.
@@ -236,14 +237,8 @@ class CameraPublisher:
         self._queryable.undeclare()
         self._pub.undeclare()
 
-    def __enter__(self) -> CameraPublisher:
-        return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-
-class CameraSubscriber:
+class CameraSubscriber(Closing):
     """Keeps the newest frame of `<robot>/cam/<name>/image`, and optionally hands each frame to a callback.
 
     Without `on_frame`, the Zenoh callback only keeps a reference to the newest payload, so it stays
@@ -308,41 +303,46 @@ class CameraSubscriber:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         payload = sample.payload
-        with self._cond:
-            self.received += 1
-            if len(payload) < HEADER_SIZE:
-                self._skip(f"short payload: {len(payload)} bytes, header alone is {HEADER_SIZE}")
-                return
-            self._pending = payload
-            if self._waiting:
-                self._cond.notify_all()
-        if self._clock is not None:
-            self._clock.count(images=1)
+        if len(payload) < HEADER_SIZE:
+            self._arrived(error=f"short payload: {len(payload)} bytes, header alone is {HEADER_SIZE}")
+        else:
+            self._arrived(pending=payload)
 
     def _on_sample_decode(self, sample: zenoh.Sample) -> None:
         try:
             frame, error = decode_frame(sample.payload.to_bytes()), None
         except ValueError as e:
             frame, error = None, e
-        with self._cond:
-            self.received += 1
-            if frame is None:
-                self._skip(error)
-                return
-            if (why := self._check(frame)) is not None:
-                self._reject(*why)
-                return
-            self._frame = frame
-            if self._waiting:
-                self._cond.notify_all()
-        if self._clock is not None:
-            self._clock.count(images=1)
+        if not self._arrived(frame=frame, error=error):
+            return
         try:
             self._on_frame(frame)
         except Exception:
             with self._cond:
                 self.callback_errors += 1
             log.exception("%s: on_frame raised on frame %d", image_key(self.robot, self.name), frame.seq)
+
+    def _arrived(self, pending: zenoh.ZBytes | None = None, frame: Frame | None = None, error: object = None) -> bool:
+        """Count a payload that arrived: skip it if malformed (`error`), reject a decoded `frame` that fails
+        the checks, else keep it as the newest (the undecoded `pending`, or `frame`), wake `frame_after`'s
+        waiters and count the image on the clock. True if it was kept."""
+        with self._cond:
+            self.received += 1
+            if error is not None:
+                self._skip(error)
+                return False
+            if frame is None:
+                self._pending = pending
+            elif (why := self._check(frame)) is not None:
+                self._reject(*why)
+                return False
+            else:
+                self._frame = frame
+            if self._waiting:
+                self._cond.notify_all()
+        if self._clock is not None:
+            self._clock.count(images=1)
+        return True
 
     def _skip(self, why: object) -> None:
         self.malformed += 1
@@ -473,12 +473,6 @@ class CameraSubscriber:
         if self._sub is not None:
             self._sub.undeclare()
             self._sub = None
-
-    def __enter__(self) -> CameraSubscriber:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 def frames_after(cameras: Sequence[CameraSubscriber], t: float, timeout: float) -> list[Frame]:

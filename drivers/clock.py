@@ -28,6 +28,7 @@ import zenoh
 
 from drivers.liveliness import declare_alive
 from drivers.lockstep import CLIENT_PREFIX, Announcement, reached, sync_key
+from drivers.teardown import Closing
 
 log = logging.getLogger(__name__)
 
@@ -80,7 +81,7 @@ class Tick:
         return cls(t, seq, frames, images, bool(flags & _LOCKSTEP))
 
 
-class ClockPublisher:
+class ClockPublisher(Closing):
     """Publishes ticks on `<robot>/clock`; a lost free-running tick only delays sleepers to the next one."""
 
     def __init__(self, session: zenoh.Session, robot: str):
@@ -94,14 +95,8 @@ class ClockPublisher:
     def close(self) -> None:
         self._pub.undeclare()
 
-    def __enter__(self) -> ClockPublisher:
-        return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
-class WallClockPublisher:
+class WallClockPublisher(Closing):
     """For a real robot without a simulator: publishes `time.time()` every `period` wall seconds from a thread."""
 
     def __init__(self, session: zenoh.Session, robot: str, period: float = 0.01):
@@ -121,12 +116,6 @@ class WallClockPublisher:
         self._thread.join()
         self._pub.close()
 
-    def __enter__(self) -> WallClockPublisher:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
 
 @dataclass
 class _Wait:
@@ -144,7 +133,7 @@ class _Wait:
         return self.until is None and not self.cameras
 
 
-class Clock:
+class Clock(Closing):
     """Robot time from `<robot>/clock`; in lockstep also the client that lets the world advance.
 
     `now()` waits up to `first_timeout` wall seconds for the first tick, then raises ClockTimeout.
@@ -444,14 +433,8 @@ class Clock:
         self._token.undeclare()
         self._announce.undeclare()
 
-    def __enter__(self) -> Clock:
-        return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
-class WallClock:
+class WallClock(Closing):
     """The same interface on the local wall clock (`time.time()`), for a robot that stamps in wall time."""
 
     def __init__(self) -> None:
@@ -497,9 +480,3 @@ class WallClock:
 
     def close(self) -> None:
         pass
-
-    def __enter__(self) -> WallClock:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

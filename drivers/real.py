@@ -33,6 +33,7 @@ from drivers.camera_config import CameraConfig
 from drivers.clock import WallClockPublisher
 from drivers.liveliness import declare_alive
 from drivers.robot import RobotConfig
+from drivers.teardown import release
 from drivers.zenoh_session import open_session
 
 log = logging.getLogger(__name__)
@@ -181,18 +182,12 @@ class RealRobot:
 
     def stop(self) -> None:
         """Undeclare everything, release the cameras, close an own session. Idempotent."""
-        if self._token is not None:
-            self._token.undeclare()
-            self._token = None
-        if self.clock is not None:
-            self.clock.close()
-            self.clock = None
+        release(self, ("_token", "undeclare"), ("clock", "close"))
         for cam in self.cameras.values():
             cam.close()
         self.cameras.clear()
-        if self._own_session and self.session is not None:
-            self.session.close()
-            self.session = None
+        if self._own_session:
+            release(self, ("session", "close"))
 
     def __enter__(self) -> RealRobot:
         return self.start()

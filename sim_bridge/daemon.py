@@ -142,21 +142,13 @@ class SimBridge:
         self._release()
 
     def _release(self) -> None:
-        if self.sync is not None:
-            self.sync.close()
-            self.sync = None
-        if self._token is not None:
-            self._token.undeclare()
-            self._token = None
+        from drivers.teardown import release
+
+        release(self, ("sync", "close"), ("_token", "undeclare"))
         for pub in self.cameras.values():
             pub.close()
         self.cameras = {}
-        if self.clock is not None:
-            self.clock.close()
-            self.clock = None
-        if self.bus is not None:
-            self.bus.shutdown()
-            self.bus = None
+        release(self, ("clock", "close"), ("bus", "shutdown"))
         if self._own_session and self.session is not None:
             self.session.close()
         self.session = None

@@ -16,6 +16,7 @@ import numpy as np
 
 from drivers.config import ConfigError, from_dict
 from drivers.robot import RobotConfig
+from drivers.teardown import Closing
 from sim_bridge.models import HIDDEN_FROM_EYES, MARKER, find_model
 
 MS = 1e-3
@@ -139,7 +140,7 @@ class MujocoJoint:
         return math.degrees(self._ctrl[self._act])
 
 
-class World:
+class World(Closing):
     """A robot config's MuJoCo model, stepped 1 ms of robot time at a time.
 
     Joints start at their configured `home` (others at `sim.rest`, else the model's zero
@@ -270,12 +271,6 @@ class World:
         for r in self._renderers.values():
             r.close()
         self._renderers.clear()
-
-    def __enter__(self) -> World:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 class _Renderer:
