@@ -11,6 +11,7 @@ if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
 
 import pytest  # noqa: E402
+from proc_camera import ROBOT, Proc  # noqa: E402
 
 from drivers.zenoh_session import ZenohConfig, free_tcp_endpoint, open_session  # noqa: E402
 
@@ -29,3 +30,13 @@ def session(zenoh_endpoint):
         yield s
     finally:
         s.close()
+
+
+@pytest.fixture
+def proc(zenoh_endpoint, session):
+    """The helper process of tests/proc_camera.py for robot ROBOT, connected to `session`; killed after."""
+    p = Proc(zenoh_endpoint, ROBOT)
+    try:
+        yield p
+    finally:
+        p.kill()

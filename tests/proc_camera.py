@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+ROBOT = "testbot"  # the robot name the test side gives the helper (the `proc` fixture of conftest.py)
 
 
 def pattern(seq: int, w: int, h: int, smooth: bool = False) -> np.ndarray:

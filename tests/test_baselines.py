@@ -7,6 +7,7 @@ from confsm.config import load_experiment
 from confsm.learner import TaskLearner
 from confsm.metrics import WorkspaceEvaluator
 from confsm.planar import PlanarArm
+from tests.helpers import explore
 
 EXP = "configs/experiments/arm7_passive.yaml"
 
@@ -25,12 +26,7 @@ def _learner(mode, n=150):
     cfg = load_experiment(EXP, [f"tasks.reach.exploration.mode={mode}", "tasks.reach.evaluation.workspace_targets=50"])
     env = PlanarArm(cfg.planar, seed=3)
     lr = TaskLearner("reach", cfg.tasks["reach"], 0)
-    s = env.observe()
-    for step in range(n):
-        ch = lr.choose(s)
-        tr = env.step(ch.u)
-        lr.apply(lr.make_record(tr, ch, 1, step))
-        s = tr.s_next
+    explore(env, lr, n)
     return cfg, env, lr
 
 

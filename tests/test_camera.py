@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 import pytest
-from proc_camera import Proc, pattern
+from proc_camera import ROBOT, pattern
 
 from drivers.camera import (
     ENCODINGS,
@@ -26,17 +26,7 @@ from drivers.camera import (
 )
 from drivers.camera_config import CameraConfig
 
-ROBOT = "testbot"
 W, H = 320, 240
-
-
-@pytest.fixture
-def proc(zenoh_endpoint, session):
-    p = Proc(zenoh_endpoint, ROBOT)
-    try:
-        yield p
-    finally:
-        p.kill()
 
 
 def header(seq: int, w: int, h: int, encoding: str, n: int) -> bytes:

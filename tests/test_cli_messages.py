@@ -4,13 +4,9 @@ alone (its config.yaml repeats the run from anywhere)."""
 
 from __future__ import annotations
 
-import os
-import queue
 import sqlite3
 import subprocess
 import sys
-import threading
-import time
 import uuid
 from pathlib import Path
 
@@ -18,54 +14,12 @@ import pytest
 import yaml
 
 from drivers.zenoh_session import ZenohConfig, free_tcp_endpoint, open_session
+from tests.helpers import ROOT, Lines, confsm
 
-ROOT = Path(__file__).resolve().parents[1]
 PLANAR = ROOT / "configs" / "experiments" / "planar_active.yaml"
 JAMES_EXP = ROOT / "configs" / "experiments" / "james_active.yaml"
 JAMES = ROOT / "configs" / "robots" / "james.yaml"
 QUICK = ["--set", "epochs=1", "--set", "steps_per_epoch=3", "--set", "iterations=20"]
-
-
-class Lines:
-    """A process's merged stdout/stderr, line by line, with the wall time each arrived."""
-
-    def __init__(self, args: list[str], cwd: Path = ROOT):
-        env = {**os.environ, "MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
-        self.t0 = time.monotonic()
-        self.proc = subprocess.Popen(
-            args, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-        )
-        self.q: queue.Queue[tuple[float, str]] = queue.Queue()
-        self.seen: list[str] = []
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        for line in self.proc.stdout:
-            self.q.put((time.monotonic() - self.t0, line.rstrip("\n")))
-
-    def wait_for(self, text: str, timeout: float = 60.0) -> float:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            try:
-                t, line = self.q.get(timeout=0.2)
-            except queue.Empty:
-                if self.proc.poll() is not None and self.q.empty():
-                    break
-                continue
-            self.seen.append(line)
-            if text in line:
-                return t
-        raise AssertionError(f"{text!r} not seen; output: {self.seen}")
-
-    def finish(self, timeout: float = 120.0) -> int:
-        rc = self.proc.wait(timeout)
-        while not self.q.empty():
-            self.seen.append(self.q.get()[1])
-        return rc
-
-
-def confsm(*args: str, cwd: Path = ROOT) -> Lines:
-    return Lines([sys.executable, "-m", "confsm.cli", *args], cwd)
 
 
 def samples(run: Path) -> list:
@@ -79,7 +33,7 @@ def samples(run: Path) -> list:
 def test_a_run_says_something_within_2_s_and_reports_the_heldout_evaluation(tmp_path):
     out = tmp_path / "run"
     p = confsm("run", str(PLANAR), "--out", str(out), *QUICK)
-    first = p.wait_for("confsm: planar_active: starting the embedded run")
+    first, _ = p.wait_for("confsm: planar_active: starting the embedded run")
     assert first < 10.0, f"first line after {first:.2f} s"  # ~0.6 s on an idle machine; 2 busy cores: slack
     assert p.seen[0].startswith("confsm: planar_active: starting")
     p.wait_for("held-out evaluation of reach, epoch 0:")

@@ -6,22 +6,11 @@ import threading
 import time
 
 import pytest
-from proc_camera import Proc
+from proc_camera import ROBOT
 
 from drivers.clock import Clock, ClockPublisher, ClockTimeout, WallClock, WallClockPublisher
 from drivers.liveliness import LivelinessTimeout, LivelinessWatcher, declare_alive, wait_for_alive
 from drivers.zenoh_session import ZenohConfig, open_session
-
-ROBOT = "testbot"
-
-
-@pytest.fixture
-def proc(zenoh_endpoint, session):
-    p = Proc(zenoh_endpoint, ROBOT)
-    try:
-        yield p
-    finally:
-        p.kill()
 
 
 @pytest.fixture

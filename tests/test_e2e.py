@@ -8,7 +8,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import sqlite3
 import subprocess
 import sys
 import time
@@ -18,6 +17,7 @@ from pathlib import Path
 import pytest
 
 from drivers.zenoh_session import free_tcp_endpoint
+from tests.helpers import store_rows
 
 ROOT = Path(__file__).resolve().parents[1]
 JAMES = ROOT / "configs/experiments/james_active.yaml"
@@ -57,16 +57,8 @@ def finish(proc: subprocess.Popen, timeout: float = WAIT) -> str:
 
 
 def rows(store: Path) -> list[tuple]:
-    """Every stored step (read-only: the store may be in use)."""
-    if not store.exists():
-        return []
-    con = sqlite3.connect(f"file:{store}?mode=ro", uri=True, timeout=10)
-    try:
-        return con.execute("SELECT task, epoch, step, time, s, s_next, u FROM samples ORDER BY id").fetchall()
-    except sqlite3.OperationalError:  # the learner has not created the table yet
-        return []
-    finally:
-        con.close()
+    """Every stored step."""
+    return store_rows(store, "task, epoch, step, time, s, s_next, u")
 
 
 def test_confsm_run_embedded_james_writes_store_metrics_and_figures(tmp_path):

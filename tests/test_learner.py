@@ -17,6 +17,7 @@ from confsm.experiment import make_learners, run_experiment
 from confsm.planar import make_planar_envs
 from confsm.store import SampleStore, checkpoint_path, load_checkpoint
 from drivers import config as _config
+from tests.helpers import explore
 from tests.test_store import same
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -313,14 +314,7 @@ def _drive(cfg, n, seed=3, learn_every=0):
 
     env = make_planar_envs(cfg)["reach"]
     lr = TaskLearner("reach", cfg.tasks["reach"], seed)
-    s = env.observe()
-    for step in range(n):
-        ch = lr.choose(s)
-        tr = env.step(ch.u)
-        lr.apply(lr.make_record(tr, ch, 1, step))
-        s = tr.s_next
-        if learn_every and (step + 1) % learn_every == 0:
-            lr.learn(0)
+    explore(env, lr, n, learn_every)
     return env, lr
 
 

@@ -25,6 +25,7 @@ from drivers.can import protocol as p  # noqa: E402
 from drivers.can.bus import make_bus  # noqa: E402
 from drivers.robot import load_robot  # noqa: E402
 from drivers.zenoh_session import ZenohConfig, open_session  # noqa: E402
+from tests.helpers import simulated_james  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 JAMES = ROOT / "configs" / "robots" / "james.yaml"
@@ -45,24 +46,10 @@ def read_all(path: Path) -> dict[str, list]:
 
 
 def test_a_simulated_james_recorded_for_two_seconds_reads_back(tmp_path, tmp_path_factory):
-    from sim_bridge.daemon import SimBridge
-
-    channel = f"rec-{uuid.uuid4().hex[:12]}"
-    cfg = load_robot(
-        JAMES,
-        [f"can.bus.channel={channel}", "can.bus.interface=virtual", "sim.realtime_factor=max", "sim.sync=free",
-         f"sim.cache_dir={tmp_path_factory.mktemp('models')}"],
-    )  # fmt: skip
-    session = open_session(ZenohConfig())
-    bus = make_bus({"interface": "virtual", "channel": channel, "preserve_timestamps": True})
     out = tmp_path / "james.mcap"
-    try:
-        with SimBridge(cfg, session=session) as bridge:
-            counts = record_robot(cfg, out, 2.0, session, bus, MarkerConfig())
-        assert bridge.error is None
-    finally:
-        bus.shutdown()
-        session.close()
+    with simulated_james("rec", tmp_path_factory.mktemp("models")) as (bridge, cfg, session, bus):
+        counts = record_robot(cfg, out, 2.0, session, bus, MarkerConfig())
+    assert bridge.error is None
     topics = read_all(out)
     cam = "/james/cam/eye/image"
     for topic in (cam, "/james/cam/eye/marker", "/james/clock", "/james/can", "/james/joints"):

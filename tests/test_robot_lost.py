@@ -5,12 +5,6 @@ took it. Waits are bounded wall timeouts; nothing asserts a duration."""
 
 from __future__ import annotations
 
-import os
-import queue
-import sqlite3
-import subprocess
-import sys
-import threading
 import time
 import uuid
 from pathlib import Path
@@ -19,6 +13,8 @@ import pytest
 
 from confsm.robot_watch import EXIT_ROBOT_LOST
 from drivers.zenoh_session import free_tcp_endpoint
+from tests import helpers
+from tests.helpers import Lines, store_rows
 
 ROOT = Path(__file__).resolve().parents[1]
 JAMES = ROOT / "configs/experiments/james_active.yaml"
@@ -35,69 +31,14 @@ SMALL = [
 LOST = "confsm: robot james lost: james/alive/sim vanished"
 
 
-class Proc:
-    """A `confsm` subprocess and its merged output, line by line."""
-
-    def __init__(self, *args: str):
-        env = {**os.environ, "MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "confsm.cli", *args],
-            cwd=ROOT,
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        self.q: queue.Queue[str] = queue.Queue()
-        self.seen: list[str] = []
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        for line in self.proc.stdout:
-            self.q.put(line.rstrip("\n"))
-
-    def wait_for(self, text: str, timeout: float = WAIT) -> str:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            try:
-                line = self.q.get(timeout=0.2)
-            except queue.Empty:
-                if self.proc.poll() is not None and self.q.empty():
-                    break
-                continue
-            self.seen.append(line)
-            if text in line:
-                return line
-        raise AssertionError(f"{text!r} not seen; output: {self.seen[-40:]}")
-
-    def finish(self, timeout: float = WAIT) -> int:
-        try:
-            rc = self.proc.wait(timeout)
-        finally:
-            if self.proc.poll() is None:
-                self.proc.kill()
-                self.proc.wait()
-        time.sleep(0.2)  # the reader thread drains the pipe
-        while not self.q.empty():
-            self.seen.append(self.q.get())
-        return rc
-
-    def kill(self) -> None:
-        self.proc.kill()
-        self.proc.wait(30)
+def confsm(*args: str) -> Lines:
+    """A `confsm` command and its merged output, line by line (waits bounded by WAIT)."""
+    return helpers.confsm(*args, timeout=WAIT)
 
 
 def rows(store: Path) -> list[tuple]:
-    """(epoch, step, robot) of every stored step (read-only: the store may be in use)."""
-    if not store.exists():
-        return []
-    con = sqlite3.connect(f"file:{store}?mode=ro", uri=True, timeout=10)
-    try:
-        return con.execute("SELECT epoch, step, robot FROM samples ORDER BY id").fetchall()
-    except sqlite3.OperationalError:  # the learner has not created the table yet
-        return []
-    finally:
-        con.close()
+    """(epoch, step, robot) of every stored step."""
+    return store_rows(store, "epoch, step, robot")
 
 
 def robot_sets(tmp_path: Path) -> list[str]:
@@ -110,13 +51,13 @@ def robot_sets(tmp_path: Path) -> list[str]:
     ]
 
 
-def start_sim(robot: list[str]) -> Proc:
-    sim = Proc("sim", str(ROBOT), *[f"--set={o}" for o in robot])
+def start_sim(robot: list[str]) -> Lines:
+    sim = confsm("sim", str(ROBOT), *[f"--set={o}" for o in robot])
     sim.wait_for("confsm sim: james up")
     return sim
 
 
-def wait_rows(store: Path, n: int, learner: Proc) -> list[tuple]:
+def wait_rows(store: Path, n: int, learner: Lines) -> list[tuple]:
     deadline = time.monotonic() + WAIT
     while len(got := rows(store)) < n:
         assert learner.proc.poll() is None, learner.seen[-40:]
@@ -132,10 +73,10 @@ def test_a_learner_whose_simulator_is_killed_exits_in_one_line_and_resumes_onto_
     learn = ["learn", str(JAMES), "--out", str(out), *SMALL, *[f"--set=robot.{o}" for o in robot]]
     sim = start_sim(robot)
     try:
-        learner = Proc(*learn)
+        learner = confsm(*learn)
         wait_rows(out / "samples.sqlite", 3, learner)
         sim.kill()
-        line = learner.wait_for(LOST, timeout=60)
+        _, line = learner.wait_for(LOST, timeout=60)
         assert "exiting (on_robot_lost: exit)" in line and "--resume" in line
         assert learner.finish(60) == EXIT_ROBOT_LOST
         assert not any("Traceback" in x for x in learner.seen), learner.seen[-40:]
@@ -144,7 +85,7 @@ def test_a_learner_whose_simulator_is_killed_exits_in_one_line_and_resumes_onto_
         assert len(first) == 1 and None not in first  # every step names the one instance that took it
 
         sim = start_sim(robot)
-        again = Proc(*learn, "--resume")
+        again = confsm(*learn, "--resume")
         again.wait_for("resumed onto a new instance of robot james")
         assert again.finish() == 0, again.seen[-40:]
     finally:
@@ -163,10 +104,10 @@ def test_a_waiting_learner_goes_on_with_a_new_simulator(tmp_path):
     learn = ["learn", str(JAMES), "--out", str(out), *SMALL, "--set=on_robot_lost=wait"]
     sim = start_sim(robot)
     try:
-        learner = Proc(*learn, *[f"--set=robot.{o}" for o in robot])
+        learner = confsm(*learn, *[f"--set=robot.{o}" for o in robot])
         wait_rows(out / "samples.sqlite", 3, learner)
         sim.kill()
-        assert "waiting for it to return" in learner.wait_for(LOST, timeout=60)
+        assert "waiting for it to return" in learner.wait_for(LOST, timeout=60)[1]
         sim = start_sim(robot)
         learner.wait_for("resumed onto a new instance of robot james")
         assert learner.finish() == 0, learner.seen[-40:]
@@ -180,9 +121,9 @@ def test_a_waiting_learner_goes_on_with_a_new_simulator(tmp_path):
 def test_a_learner_without_a_robot_says_so_in_one_line(tmp_path):
     robot = ["can.bus.interface=zenoh", f"can.bus.channel=none{uuid.uuid4().hex[:8]}"]
     robot += [f"zenoh.listen=[{free_tcp_endpoint()}]"]
-    learner = Proc("learn", str(JAMES), "--out", str(tmp_path / "run"), *[f"--set=robot.{o}" for o in robot])
+    learner = confsm("learn", str(JAMES), "--out", str(tmp_path / "run"), *[f"--set=robot.{o}" for o in robot])
     try:
-        line = learner.wait_for("confsm: waiting for robot james:", timeout=60)
+        _, line = learner.wait_for("confsm: waiting for robot james:", timeout=60)
         assert "james/alive/sim or james/alive/robot" in line and "tcp/127.0.0.1:" in line
     finally:
         learner.kill()

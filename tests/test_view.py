@@ -4,7 +4,6 @@ checked by their header and read back with Rerun's own RrdReader."""
 from __future__ import annotations
 
 import time
-import uuid
 from pathlib import Path
 
 import numpy as np
@@ -14,12 +13,7 @@ pytest.importorskip("rerun")
 
 from confsm.store import SampleStore, StepRecord  # noqa: E402
 from confsm.view import RRD_MAGIC, RobotView, RunView, close_stream, open_stream  # noqa: E402
-from drivers.can.bus import make_bus  # noqa: E402
-from drivers.robot import load_robot  # noqa: E402
-from drivers.zenoh_session import ZenohConfig, open_session  # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[1]
-JAMES = ROOT / "configs" / "robots" / "james.yaml"
+from tests.helpers import simulated_james  # noqa: E402
 
 
 def entities(path: Path) -> set[str]:
@@ -36,29 +30,15 @@ def check_rrd(path: Path, min_size: int) -> None:
 
 
 def test_a_simulated_james_viewed_headless_writes_an_rrd(tmp_path, tmp_path_factory):
-    from sim_bridge.daemon import SimBridge
-
-    channel = f"view-{uuid.uuid4().hex[:12]}"
-    cfg = load_robot(
-        JAMES,
-        [f"can.bus.channel={channel}", "can.bus.interface=virtual", "sim.realtime_factor=max", "sim.sync=free",
-         f"sim.cache_dir={tmp_path_factory.mktemp('models')}"],
-    )  # fmt: skip
-    session = open_session(ZenohConfig())
-    bus = make_bus({"interface": "virtual", "channel": channel, "preserve_timestamps": True})
     out = tmp_path / "james.rrd"
-    try:
-        with SimBridge(cfg, session=session) as bridge:
-            rec = open_stream("confsm-test-view", out)
-            with RobotView(rec, cfg, session, bus) as view:
-                deadline = time.monotonic() + 30.0
-                while time.monotonic() < deadline and min(view.counts.values()) < 5:
-                    time.sleep(0.1)
-            close_stream(rec)
-        assert bridge.error is None
-    finally:
-        bus.shutdown()
-        session.close()
+    with simulated_james("view", tmp_path_factory.mktemp("models")) as (bridge, cfg, session, bus):
+        rec = open_stream("confsm-test-view", out)
+        with RobotView(rec, cfg, session, bus) as view:
+            deadline = time.monotonic() + 30.0
+            while time.monotonic() < deadline and min(view.counts.values()) < 5:
+                time.sleep(0.1)
+        close_stream(rec)
+    assert bridge.error is None
     assert view.counts["images"] >= 5 and view.counts["markers"] >= 5 and view.counts["joints"] >= 5
     check_rrd(out, 50_000)  # a few frames (compressed in the file)
     got = entities(out)
