@@ -382,21 +382,13 @@ class MotorCard:
             ticks = [0, 0]
             for ch, ax in self.axes.items():
                 exact = ax.backend.read_position() * ax.tpd  # unrounded: a speed from whole ticks is too coarse
-                ticks[ch] = _sat(exact, _INT32)
-                if ax.mode in _DRIVEN_MODES and not ax.travel_lo <= exact <= ax.travel_hi:
-                    self.guards["overtravel"] += 1
-                    log.error(
-                        "board %d channel %d: over-travel, measured %.2f deg outside %.2f..%.2f (+-%.2f): stopped",
-                        self.address,
-                        ch,
-                        exact / ax.tpd,
-                        ax.cfg.min,
-                        ax.cfg.max,
-                        ax.cfg.overtravel,
-                    )
-                    self._fault(ax, p.Fault.OVERTRAVEL)
-                if ax.sample is not None and now > ax.sample[0]:
-                    ax.meas_speed = (exact - ax.sample[1]) / (now - ax.sample[0])
+                t = round(exact)  # _sat(exact, _INT32), inlined: 200 broadcasts per robot second
+                ticks[ch] = _INT32[0] if t < _INT32[0] else _INT32[1] if t > _INT32[1] else t
+                if not ax.travel_lo <= exact <= ax.travel_hi and ax.mode in _DRIVEN_MODES:
+                    self._overtravel(ch, ax, exact)
+                sample = ax.sample
+                if sample is not None and now > sample[0]:
+                    ax.meas_speed = (exact - sample[1]) / (now - sample[0])
                 ax.sample = (now, exact)
             if self.policy & _POSITION_BIT:
                 # p.encode_position(self.address, *ticks), built directly: 200 frames per robot second.
@@ -414,6 +406,19 @@ class MotorCard:
                 self.can_status = 0  # latched bits clear once reported
                 self._status_dirty = True
         return out
+
+    def _overtravel(self, ch: int, ax: _Axis, exact: float) -> None:
+        self.guards["overtravel"] += 1
+        log.error(
+            "board %d channel %d: over-travel, measured %.2f deg outside %.2f..%.2f (+-%.2f): stopped",
+            self.address,
+            ch,
+            exact / ax.tpd,
+            ax.cfg.min,
+            ax.cfg.max,
+            ax.cfg.overtravel,
+        )
+        self._fault(ax, p.Fault.OVERTRAVEL)
 
     def status(self) -> p.Status:
         """What the next STATUS broadcast says."""

@@ -131,6 +131,11 @@ class BoardStatus:
 Joints = Iterable[int | str] | None
 
 
+def _take(values: list[float], idx: list[int]) -> np.ndarray:
+    """`values` at `idx`, as a new array."""
+    return np.array([values[i] for i in idx], dtype=float)
+
+
 class _BusListener(can.Listener):
     """The one `can.Notifier` of a bus and its listener, shared by every MotionControl on the bus: each frame
     goes to all.
@@ -241,10 +246,17 @@ class MotionControl:
         self._rate: dict[int, list[float]] = {}  # board -> stamps of its recent POSITION broadcasts
         self._last_bcast: dict[int, tuple[float, int, int]] = {}
         self.address_conflicts: Counter[int] = Counter()  # board -> times two senders were seen
-        self._pos = np.full(n, np.nan)
-        self._stamp = np.full(n, np.nan)
-        self._speed = np.full(n, np.nan)
-        self._anchor = np.full((n, 2), np.nan)  # (deg, stamp) where the current speed window began
+        # The latest POSITION broadcast per joint: plain lists of floats, written 200 times per robot second
+        # per board (numpy scalars cost more there); readers take numpy copies.
+        self._pos = [math.nan] * n
+        self._stamp = [math.nan] * n
+        self._speed = [math.nan] * n
+        self._anchor_deg = [math.nan] * n  # where the current speed window began
+        self._anchor_stamp = [math.nan] * n
+        self._channels: dict[int, tuple[tuple[int, int, float], ...]] = {  # board -> (joint, channel, ticks/deg)
+            b: tuple((i, j.channel, float(j.ticks_per_deg)) for i, j in enumerate(self.joints) if j.board == b)
+            for b in self.boards
+        }
         self._faults = np.zeros(n, dtype=int)
         self._last_move = np.full(n, -np.inf)
         self._status: dict[int, p.Status] = {}
@@ -328,18 +340,16 @@ class MotionControl:
 
     def _on_position(self, stamp: float, board: int, ticks0: int, ticks1: int) -> None:
         with self._cond:
-            if board in self._board_set:
-                self._count_broadcast(stamp, board, ticks0, ticks1)
-            for ch, ticks in ((0, ticks0), (1, ticks1)):
-                i = self._index.get((board, ch))
-                if i is None:
-                    continue
-                deg = ticks / self._tpd[i]
-                a_deg, a_stamp = self._anchor[i]
+            if board not in self._board_set:
+                return
+            self._count_broadcast(stamp, board, ticks0, ticks1)
+            for i, ch, tpd in self._channels[board]:
+                deg = (ticks1 if ch else ticks0) / tpd
+                a_stamp = self._anchor_stamp[i]
                 if not stamp - a_stamp < SPEED_WINDOW:  # window complete, or the first frame (NaN)
                     if stamp > a_stamp:
-                        self._speed[i] = (deg - a_deg) / (stamp - a_stamp)
-                    self._anchor[i] = deg, stamp
+                        self._speed[i] = (deg - self._anchor_deg[i]) / (stamp - a_stamp)
+                    self._anchor_deg[i], self._anchor_stamp[i] = deg, stamp
                 self._pos[i], self._stamp[i] = deg, stamp
 
     def _count_broadcast(self, stamp: float, board: int, ticks0: int, ticks1: int) -> None:
@@ -641,7 +651,7 @@ class MotionControl:
         now = self.clock.now()
         with self._cond:
             moved_now = bool(np.all(now - self._last_move[idx] < poll))
-            ahead = np.abs(self._targets[idx] - self._pos[idx])
+            ahead = np.abs(self._targets[idx] - _take(self._pos, idx))
         travel = float(np.nan_to_num(ahead / self.ref_speeds[idx], nan=0.0).max(initial=0.0))
         if moved_now and travel > poll:
             # Called as the move was sent: a board's trajectory lasts distance / speed, so no poll says done
@@ -749,7 +759,7 @@ class MotionControl:
 
         def received() -> bool:
             with self._cond:
-                return not np.isnan(self._stamp[idx]).any()
+                return not any(math.isnan(self._stamp[i]) for i in idx)
 
         # Right after open() the first broadcast may still be on its way: look every broadcast period.
         while not received() and not self.clock.now() - self._opened_at > self.stale_after:
@@ -761,7 +771,7 @@ class MotionControl:
 
         def fresh() -> bool:  # called under the clock's lock: no clock call in here
             with self._cond:
-                return bool(np.all(asked - self._stamp[idx] <= self.stale_after))  # NaN fails
+                return all(asked - self._stamp[i] <= self.stale_after for i in idx)  # NaN fails
 
         # A robot running far faster than real time can be stale by the clock for a moment while this
         # host takes in its broadcasts: stale means none fresh as of the call arrives within reply_timeout.
@@ -786,14 +796,14 @@ class MotionControl:
         self._fresh(idx)
         self._check_conflicts(idx)
         with self._cond:
-            return self._pos[idx].copy(), self._stamp[idx].copy()
+            return _take(self._pos, idx), _take(self._stamp, idx)
 
     def encoder_speeds(self, joints: Joints = None) -> np.ndarray:
         """deg per clock() second, from the broadcasts over the last SPEED_WINDOW (updated that often)."""
         idx = self._indices(joints)
         self._fresh(idx)
         with self._cond:
-            return self._speed[idx].copy()
+            return _take(self._speed, idx)
 
     def read_encoders(self, joints: Joints = None) -> np.ndarray:
         """Positions (deg) queried with GET_ENCODER_POSITION instead of taken from the broadcasts."""
