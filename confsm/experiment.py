@@ -31,6 +31,7 @@ from the checkpoint, so a resumed run is not step-for-step identical to an unint
 
 from __future__ import annotations
 
+import gc
 import math
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -229,6 +230,9 @@ def run_experiment(
     torch.set_num_threads(1)  # small matrices: threading costs more than it gives
     try:
         first, started = run.open(resume)
+        # What is alive once the run is set up (modules, torch, the robot's drivers) lives as long as the run:
+        # frozen, the collector's full passes skip it (0.8 s of GC in the 28 s main job, 0.1 s frozen).
+        gc.freeze()
         for epoch in range(first, cfg.total_epochs + 1):
             if not (epoch == first and any(started.values())):
                 for learner in run.learners.values():
@@ -253,5 +257,6 @@ def run_experiment(
             robot.check()  # what failed after the robot vanished (a wait timing out): the robot is gone
         raise
     finally:
+        gc.unfreeze()
         torch.set_num_threads(torch_threads)
         run.folder.close()

@@ -150,18 +150,21 @@ class HalEnvironment:
         return self.motion.encoders(self.joints)[0]
 
     def _move(self, target: np.ndarray) -> tuple[float, float | None]:
-        """Send targets, wait until the encoders confirm them and for the rest of the interval; (sent, done)
-        robot times, done None when the motion was not confirmed (the error is in `last_error`)."""
+        """Send targets, wait out the interval, then until the encoders confirm them; (sent, done) robot
+        times, done None when the motion was not confirmed (the error is in `last_error`).
+
+        The motion is confirmed when the interval ends (at once, where the joints got there by then), not
+        polled toward it: each poll is a stop of a lockstep world, and the step waits the interval out anyway."""
         t0 = self.clock.now()
         self.last_error = None
         try:
             self.motion.position_move(target, self.joints)
+            self.clock.sleep_until(t0 + self.interval, timeout=self.timeouts.clock)
             t_done = self.motion.wait_motion_done(self.timeouts.motion, poll=MOTION_POLL, joints=self.joints)
         except MotionNotConfirmed as e:
             self.unconfirmed += 1
             self.last_error, t_done = e, None
             log.warning("step at robot time %.3f not confirmed (stored invalid): %s", t0, e)
-        self.clock.sleep_until(t0 + self.interval, timeout=self.timeouts.clock)
         return t0, t_done
 
     def step(self, u: np.ndarray) -> Transition:

@@ -61,6 +61,7 @@ class FakeMotion:
         self.move_error: Exception | None = None
         self.encoder_error: Exception | None = None
         self._target: dict[str, float] = {}
+        self._move_end = -np.inf  # robot time the latest move ends
         self.closed = False
 
     def _names(self, joints: Iterable[str] | None) -> list[str]:
@@ -87,10 +88,12 @@ class FakeMotion:
         limits = {j.name: (j.min, j.max) for j in self.joints}
         ends = np.array([np.clip(t, *limits[n]) for n, t in zip(names, targets, strict=True)])  # as the cards stop them
         self._target = dict(zip(names, ends, strict=True))
+        self._move_end = self.clock.t + MOTION_TIME
         return ends
 
     def wait_motion_done(self, timeout: float = 10.0, poll: float = 0.005, joints=None) -> float:
-        self.clock.t += MOTION_TIME
+        """Done once the move's MOTION_TIME has passed (at once, if it has)."""
+        self.clock.t = max(self.clock.t, self._move_end)
         if self.fail_with is not None:
             e, self.fail_with = self.fail_with, None
             raise e

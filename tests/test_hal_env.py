@@ -100,8 +100,9 @@ def test_a_step_moves_by_u_then_reads_the_state_after_the_motion():
     np.testing.assert_allclose(tr.s, s)
     np.testing.assert_allclose(tr.s_next, [170.0, 180.0])
     assert not tr.clipped and tr.unconfirmed is None and tr.time == t0
-    assert marker.reads[-1] == t0 + MOTION_TIME  # the first frame after the motion ended, not before
-    assert client.clock.now() == t0 + 1.0  # the rest of the interval waited out in robot time
+    # The interval waited out in robot time (the move took MOTION_TIME of it), the motion confirmed at its
+    # end, and the state read from a frame after that.
+    assert MOTION_TIME < 1.0 and marker.reads[-1] == t0 + 1.0 == client.clock.now()
     # The next step starts from this step's s_next without looking again.
     reads = len(marker.reads)
     tr2 = env.step(np.array([0.0, 0.0]))
