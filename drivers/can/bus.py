@@ -82,6 +82,24 @@ def rx_empty(bus: can.BusABC) -> Callable[[], bool] | None:
     return lambda: not frames
 
 
+def waiting_frames(bus: can.BusABC) -> Callable[[int], list[can.Message]] | None:
+    """For python-can's `virtual` bus (exactly: not a subclass) with no filters set, a function that takes
+    up to `n` of the frames waiting in its receive queue without blocking: what `n` calls of `recv(0)` give,
+    for a single receiver (one `can.Notifier`) draining a burst at a fraction of the cost. None for other
+    buses."""
+    if type(bus) is not VirtualBus or bus.filters:
+        return None
+    frames = bus.queue.queue  # queue.Queue's deque (unbounded): popleft is atomic, senders append
+
+    def take(n: int) -> list[can.Message]:
+        out = []
+        for _ in range(min(n, len(frames))):
+            out.append(frames.popleft())
+        return out
+
+    return take
+
+
 def handing_sender(bus: can.BusABC) -> Callable[[can.Message], None] | None:
     """For python-can's `virtual` bus (exactly: not a subclass), a faster `send` that hands the message
     itself to the first receiver and a copy to each other one (VirtualBus deep-copies it for every

@@ -51,7 +51,7 @@ import can
 import numpy as np
 
 from drivers.can import protocol as p
-from drivers.can.bus import rx_empty
+from drivers.can.bus import rx_empty, waiting_frames
 from drivers.can.config import JointConfig
 from drivers.clock import ClockTimeout, RobotTime, WallClock
 
@@ -152,8 +152,11 @@ class _BusListener(can.Listener):
         self.bus = bus
         self.listeners: list[Callable[[can.Message], None]] = []
         self.clocks: list[RobotTime] = []
-        # Frames from the boards are counted once per burst (when the receive queue is empty, where the bus
-        # can tell): one clock call, not one per frame; only the notifier's thread touches `_uncounted`.
+        # The notifier hands over one frame; where the bus lets us, the rest of its burst is taken at once
+        # (`waiting_frames`). Frames from the boards are counted once per burst (when the receive queue is
+        # empty, where the bus can tell): one clock call, not one per frame; only the notifier's thread
+        # touches `_uncounted`.
+        self._waiting = waiting_frames(bus)
         self._rx_empty = rx_empty(bus)
         self._uncounted = 0
         self.notifier = can.Notifier(bus, [], timeout=0.05)
@@ -181,6 +184,16 @@ class _BusListener(can.Listener):
         self.notifier.stop(5.0)
 
     def on_message_received(self, msg: can.Message) -> None:
+        if self._waiting is None:
+            self._take(msg)
+            return
+        burst = [msg]
+        while burst:  # up to MAX_UNCOUNTED frames at a time, so that the clocks hear of a long burst as it goes
+            for m in burst:
+                self._take(m)
+            burst = self._waiting(MAX_UNCOUNTED)
+
+    def _take(self, msg: can.Message) -> None:
         for listener in self.listeners:
             try:
                 listener(msg)
