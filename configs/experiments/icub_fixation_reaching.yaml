@@ -37,8 +37,9 @@ tasks:
     home_after_lost: 5
     confidence: {kind: global, grid: [4, 4, 4, 4]}
     exploration: {mode: active, goal: fixed, goal_state: [159.5, 119.5, 159.5, 119.5]}
-    # Held-out fixation trials: the hand placed by the arm, the eyes from a pose it was seen from.
-    evaluation: {every: 2}
+    # Held-out fixation trials: the hand placed by the arm, the eyes from a pose it was seen from; at its
+    # epochs 0, 10 and 20 (`--set tasks.fixation.evaluation.every=5` for learning curves, as docs/results.md).
+    evaluation: {every: 10}
   reaching:
     part: right_arm
     joints: [r_shoulder_yaw, r_shoulder_pitch, r_elbow]
@@ -67,5 +68,6 @@ tasks:
     steps_per_epoch: 30
     confidence: {kind: global, grid: [6, 6, 6]}
     exploration: {mode: active, goal: uniform}
-    # A reaching trial step is one arm command and up to 5 fixation commands: evaluated every 4 epochs.
-    evaluation: {every: 4}
+    # A reaching trial step is one arm command and up to 5 fixation commands (an evaluation takes about as
+    # long as 5 epochs of learning): at its epochs 0, 10 and 20 (`--set tasks.reaching.evaluation.every=5`).
+    evaluation: {every: 10}
