@@ -46,6 +46,7 @@ from drivers.config import ConfigError
 from drivers.liveliness import LivelinessWatcher, declare_alive
 from drivers.lockstep import LockstepServer
 from drivers.robot import RobotConfig, load_robot
+from drivers.teardown import release
 from drivers.zenoh_session import open_session
 from sim_bridge.world import World
 
@@ -142,8 +143,6 @@ class SimBridge:
         self._release()
 
     def _release(self) -> None:
-        from drivers.teardown import release
-
         release(self, ("sync", "close"), ("_token", "undeclare"))
         for pub in self.cameras.values():
             pub.close()
