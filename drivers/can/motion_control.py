@@ -131,7 +131,7 @@ class BoardStatus:
 Joints = Iterable[int | str] | None
 
 
-def _take(values: list[float], idx: list[int]) -> np.ndarray:
+def _at(values: list[float], idx: list[int]) -> np.ndarray:
     """`values` at `idx`, as a new array."""
     return np.array([values[i] for i in idx], dtype=float)
 
@@ -188,7 +188,7 @@ class _BusListener(can.Listener):
             self._take(msg)
             return
         burst = [msg]
-        while burst:  # up to MAX_UNCOUNTED frames at a time, so that the clocks hear of a long burst as it goes
+        while burst:  # what is waiting, a chunk at a time (frames that keep coming join a later chunk)
             for m in burst:
                 self._take(m)
             burst = self._waiting(MAX_UNCOUNTED)
@@ -664,7 +664,7 @@ class MotionControl:
         now = self.clock.now()
         with self._cond:
             moved_now = bool(np.all(now - self._last_move[idx] < poll))
-            ahead = np.abs(self._targets[idx] - _take(self._pos, idx))
+            ahead = np.abs(self._targets[idx] - _at(self._pos, idx))
         travel = float(np.nan_to_num(ahead / self.ref_speeds[idx], nan=0.0).max(initial=0.0))
         if moved_now and travel > poll:
             # Called as the move was sent: a board's trajectory lasts distance / speed, so no poll says done
@@ -809,14 +809,14 @@ class MotionControl:
         self._fresh(idx)
         self._check_conflicts(idx)
         with self._cond:
-            return _take(self._pos, idx), _take(self._stamp, idx)
+            return _at(self._pos, idx), _at(self._stamp, idx)
 
     def encoder_speeds(self, joints: Joints = None) -> np.ndarray:
         """deg per clock() second, from the broadcasts over the last SPEED_WINDOW (updated that often)."""
         idx = self._indices(joints)
         self._fresh(idx)
         with self._cond:
-            return _take(self._speed, idx)
+            return _at(self._speed, idx)
 
     def read_encoders(self, joints: Joints = None) -> np.ndarray:
         """Positions (deg) queried with GET_ENCODER_POSITION instead of taken from the broadcasts."""
