@@ -280,16 +280,51 @@ class _Renderer:
         self._r = mujoco.Renderer(model, height=height, width=width)
         self._cam = mujoco.MjvCamera()
         self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._aspect = width / height
 
     def render(
         self, data: mujoco.MjData, camera_id: int, option: mujoco.MjvOption, out: np.ndarray | None
     ) -> np.ndarray:
         self._cam.fixedcamid = camera_id
         self._r.update_scene(data, self._cam, option)
+        cull_outside_view(self._r.scene, self._aspect)
         return self._r.render(out=out)
 
     def close(self) -> None:
         self._r.close()
+
+
+def cull_outside_view(scene: mujoco.MjvScene, aspect: float) -> int:
+    """Drop from `scene` the geoms whose bounding sphere lies wholly outside the camera's view frustum (they
+    become `mjGEOM_NONE`, which `mjr_render` skips); returns how many. Such a geom draws no pixel, so the
+    image is the same to the bit, but Mesa's llvmpipe would still transform every vertex: from iCub's eyes
+    most of its 60k mesh faces (legs, waist, the other arm) are out of view, and culling them makes a frame
+    2-3x cheaper. Only perspective cameras are culled."""
+    cam, other = scene.camera[0], scene.camera[1]
+    if cam.orthographic or scene.ngeom == 0:
+        return 0
+    # A mono render looks from the mean of the scene camera's two eye poses (`mjv_averageCamera`).
+    eye = (np.asarray(cam.pos, float) + np.asarray(other.pos, float)) / 2
+    (f0, f1, f2), (u0, u1, u2) = cam.forward, cam.up
+    axes = np.array([[f1 * u2 - f2 * u1, f2 * u0 - f0 * u2, f0 * u1 - f1 * u0], [u0, u1, u2], [f0, f1, f2]])
+    near, top, bottom, centre = cam.frustum_near, cam.frustum_top, cam.frustum_bottom, cam.frustum_center
+    half = cam.frustum_width or 0.5 * aspect * (top - bottom)
+    # Outward unit normals, in camera axes (x right, y up, z along the view), of the four side planes through
+    # the eye and of the near plane (at z = near).
+    normals = np.array(
+        [[near, 0, -(centre + half)], [-near, 0, centre - half], [0, near, -top], [0, -near, bottom], [0, 0, -1]]
+    )
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    geoms = scene.geoms[: scene.ngeom]
+    radius = np.array([g.modelrbound for g in geoms])
+    dist = (np.array([g.pos for g in geoms], float) - eye) @ (normals @ axes).T
+    dist[:, 4] += near
+    margin = 1.01 * radius + 1e-3  # float32 poses: keep anything near an edge
+    outside = (dist > margin[:, None]).any(axis=1) & (radius > 0)  # planes and decor have no bounding sphere
+    culled = np.flatnonzero(outside)
+    for i in culled:
+        geoms[i].type = mujoco.mjtGeom.mjGEOM_NONE
+    return len(culled)
 
 
 def _check_cameras(robot_cfg: RobotConfig) -> None:

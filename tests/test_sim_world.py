@@ -13,7 +13,7 @@ from confsm.vision import MarkerConfig, detect_marker
 from drivers.config import ConfigError
 from drivers.robot import load_robot
 from sim_bridge.models import HIDDEN_FROM_EYES
-from sim_bridge.world import MS, World
+from sim_bridge.world import MS, World, cull_outside_view
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOTS = {name: ROOT / "configs" / "robots" / f"{name}.yaml" for name in ("james", "icub", "pantilt")}
@@ -105,6 +105,30 @@ def test_icub_eyes_do_not_see_the_inside_of_their_head(model_cache):
         assert np.array_equal(seen, w.render("left"))
 
 
+@pytest.mark.parametrize("name", ["icub", "james"])
+def test_frustum_culling_leaves_every_frame_bit_identical(name, model_cache):
+    """Across random poses of every joint, the culled frame equals MuJoCo's own unculled render to the bit,
+    and iCub's eyes do cull geoms (the speed-up is real)."""
+    rng = np.random.default_rng(7)
+    with make_world(name, model_cache) as w:
+        cam = mujoco.MjvCamera()
+        cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        culled = []
+        for _ in range(12):
+            for joint in w.joints.values():
+                joint.set_desired_position(float(rng.uniform(-40, 40)))
+            w.step_ms(300)
+            for camera, cfg in w.cfg.cameras.items():
+                seen = w.render(camera).copy()
+                with mujoco.Renderer(w.model, height=cfg.height, width=cfg.width) as plain:
+                    cam.fixedcamid = w._cam_ids[camera]
+                    plain.update_scene(w.data, cam, w._scene_option)
+                    assert np.array_equal(seen, plain.render())
+                    culled.append(cull_outside_view(plain.scene, cfg.width / cfg.height))
+        if name == "icub":
+            assert min(culled) > 0 and np.mean(culled) > 10, culled
+
+
 def test_james_marker_follows_shoulder_pitch_and_upper_arm_roll(model_cache):
     with make_world("james", model_cache) as w:
         start = marker_xy(w.render("eye"))
@@ -173,7 +197,7 @@ def test_an_unknown_model_is_named_with_the_known_ones(model_cache):
         ("sim.model_options.robot=7", "sim.model_options.robot"),
     ],
 )
-def test_bad_icub_mounts_and_options_name_the_field(override, field, model_cache):
+def test_bad_icub_mounts_and_options_camerathe_field(override, field, model_cache):
     with pytest.raises(ConfigError) as e:
         make_world("icub", model_cache, override)
     assert e.value.field == field

@@ -103,7 +103,6 @@ def main() -> None:
     if args.cores:
         cpus = sorted(os.sched_getaffinity(0))[: args.cores]
         os.sched_setaffinity(0, cpus)
-        os.environ.setdefault("LP_NUM_THREADS", str(args.cores))  # read when the first GL context is made
         print(f"pinned to cores {cpus}")
     for robot in args.robots:
         overrides = [
