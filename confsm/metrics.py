@@ -60,8 +60,10 @@ def closed_loop(
         if not np.all(np.isfinite(u)):
             seen.append(None)
             break
-        s = env.step(u).s_next
-        if settle is not None:
+        if settle is None:
+            s = env.step(u).s_next
+        else:  # the state counts once the settling task has run (read before it, nothing holds it)
+            env.move_to(env.joint_positions() + u)
             settle()
             s = env.observe()
         seen.append(s)

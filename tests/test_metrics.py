@@ -21,6 +21,7 @@ from confsm.heldout import (
     write_heldouts,
 )
 from confsm.metrics import (
+    closed_loop,
     confidence_coverage,
     coverage,
     make_evaluators,
@@ -246,6 +247,37 @@ def test_perfect_models_score_zero_on_fixation_and_reaching(head_setup):
     assert out_f["heldout_prediction_error"] < 1e-9
     # The build's servo stops within 1 px of the image centres: the held-out gaze is that exact.
     assert out_r["heldout_prediction_error"] < 0.05
+
+
+class _Logged:
+    """An environment whose state is its joints, logging what an evaluation asks of it."""
+
+    def __init__(self):
+        self.q, self.calls = np.zeros(3), []
+
+    def observe(self) -> np.ndarray:
+        self.calls.append("observe")
+        return self.q.copy()
+
+    def joint_positions(self) -> np.ndarray:
+        return self.q.copy()
+
+    def move_to(self, q: np.ndarray) -> None:
+        self.calls.append("move")
+        self.q = np.asarray(q, float)
+
+    def step(self, u: np.ndarray):
+        raise AssertionError("a settled state is read after the settling task, not with the move")
+
+
+def test_a_settled_closed_loop_reads_its_state_once_settled():
+    """iCub reaching: the gaze is read once fixation has run, not right after the arm moved (no one holds it then)."""
+    env = _Logged()
+    seen = closed_loop(
+        env, lambda s, ds: ds, np.full(3, 3.0), 2, (-2.0, 2.0), settle=lambda: env.calls.append("settle")
+    )
+    assert env.calls == ["observe", "move", "settle", "observe", "move", "settle", "observe"]
+    np.testing.assert_allclose(seen, [[0, 0, 0], [2, 2, 2], [3, 3, 3]])
 
 
 def test_settling_task_must_come_first():
