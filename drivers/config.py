@@ -9,6 +9,7 @@ fails at start rather than halfway through a run.
 from __future__ import annotations
 
 import dataclasses
+import re
 import types
 import typing
 from collections.abc import Mapping
@@ -139,8 +140,16 @@ def from_dict(cls: type[T], data: Mapping[str, Any], *, source: str = "", path: 
                 # a validate() names the field under its own object: here the file and the full path
                 field = f"{path}.{e.field}" if path and e.field else e.field or path
                 raise ConfigError(source, field, e.expected, e.got) from None
-            raise ConfigError(source, path, str(e), "<invalid>") from None
+            raise ConfigError(source, path, str(e), _named_values(obj, str(e))) from None
     return obj
+
+
+def _named_values(obj: Any, message: str) -> dict[str, Any] | str:
+    """The values of the fields of `obj` that a `validate()` message names (what the user wrote)."""
+    named = {
+        f.name: getattr(obj, f.name) for f in dataclasses.fields(obj) if re.search(rf"\b{re.escape(f.name)}\b", message)
+    }
+    return named or "<invalid>"
 
 
 def to_dict(obj: Any) -> Any:

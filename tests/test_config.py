@@ -1,5 +1,7 @@
 """Typed config: bad values fail at start with the file, the field and what was expected."""
 
+from pathlib import Path
+
 import pytest
 
 from drivers import config
@@ -59,6 +61,15 @@ def test_validate_errors_carry_the_file(tmp_path):
     p = write(tmp_path, "name: r\ncan: {parts: {arm: {joints: [{name: a, board: 20, channel: 0}]}}}")
     with pytest.raises(ConfigError, match="board address 1..14"):
         config.load(RobotConfig, p)
+
+
+def test_a_failed_validate_shows_the_values_it_names():
+    """`--set epochs=-1`: the error shows what was written, not only the rule."""
+    from confsm.config import load_experiment
+
+    with pytest.raises(ConfigError) as e:
+        load_experiment(Path(__file__).parents[1] / "configs/experiments/james_active.yaml", ["epochs=-1"])
+    assert "epochs >= 0" in str(e.value) and e.value.got["epochs"] == -1 and "dt" in e.value.got
 
 
 def test_overrides_set_nested_values(tmp_path):
