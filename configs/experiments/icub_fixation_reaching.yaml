@@ -68,6 +68,7 @@ tasks:
     steps_per_epoch: 30
     confidence: {kind: global, grid: [6, 6, 6]}
     exploration: {mode: active, goal: uniform}
-    # A reaching trial step is one arm command and up to 5 fixation commands (an evaluation takes about as
-    # long as 5 epochs of learning): at its epochs 0, 10 and 20 (`--set tasks.reaching.evaluation.every=5`).
+    # A reaching trial step is one arm command and 5 fixation commands (an evaluation, 16 trials of 4 steps,
+    # takes about as long as 3 epochs of learning): at its epochs 0, 10 and 20
+    # (`--set tasks.reaching.evaluation.every=5` for learning curves).
     evaluation: {every: 10}
