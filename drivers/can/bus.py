@@ -8,7 +8,6 @@ is all it takes to move the cards and the host onto another transport.
 from __future__ import annotations
 
 import copy
-import queue
 import time
 from collections.abc import Callable, Iterable
 from typing import Any
@@ -100,34 +99,46 @@ def waiting_frames(bus: can.BusABC) -> Callable[[int], list[can.Message]] | None
     return take
 
 
-def handing_sender(bus: can.BusABC) -> Callable[[can.Message], None] | None:
-    """For python-can's `virtual` bus (exactly: not a subclass), a faster `send` that hands the message
-    itself to the first receiver and a copy to each other one (VirtualBus deep-copies it for every
-    receiver), for a sender that never touches a message again once sent (the card rack's fresh frames);
-    None for other buses (use `bus.send`)."""
+def handing_sender(bus: can.BusABC) -> Callable[[list[can.Message]], None] | None:
+    """For python-can's `virtual` bus (exactly: not a subclass), a `send_many` that hands a burst of messages
+    to each receiver's queue at once: the messages themselves to the first receiver and copies to each other
+    one (VirtualBus deep-copies every message for every receiver, one queue put at a time), for a sender that
+    never touches a message again once sent (the card rack's fresh frames). A receiver's full queue takes what
+    fits, and `CanOperationError` says some did not go. None for other buses (use `bus.send`)."""
     if type(bus) is not VirtualBus:
         return None
     vbus: Any = bus
 
-    def send(msg: can.Message) -> None:
+    def send_many(msgs: list[can.Message]) -> None:
         vbus._check_if_open()
         if not vbus.preserve_timestamps:
-            msg.timestamp = time.time()
+            now = time.time()
+            for m in msgs:
+                m.timestamp = now
         own, first, all_sent = vbus.queue, True, True
         for bus_queue in vbus.channel:
             if bus_queue is own and not vbus.receive_own_messages:
                 continue
-            m = msg if first else copy.copy(msg)
-            if not first:
-                m.data = bytearray(msg.data)
+            batch = msgs if first else [_copied(m) for m in msgs]
             first = False
-            m.channel = vbus.channel_id
-            m.is_rx = bus_queue is not own
-            try:
-                bus_queue.put_nowait(m)
-            except queue.Full:
-                all_sent = False
+            is_rx = bus_queue is not own
+            for m in batch:
+                m.channel, m.is_rx = vbus.channel_id, is_rx
+            with bus_queue.mutex:  # what put_nowait does for each message, once for the burst
+                room = len(batch) if bus_queue.maxsize <= 0 else max(0, bus_queue.maxsize - bus_queue._qsize())
+                if room < len(batch):
+                    all_sent, batch = False, batch[:room]
+                if batch:
+                    bus_queue.queue.extend(batch)
+                    bus_queue.unfinished_tasks += len(batch)
+                    bus_queue.not_empty.notify(len(batch))
         if not all_sent:
             raise can.CanOperationError("Could not send message to one or more recipients")
 
-    return send
+    return send_many
+
+
+def _copied(msg: can.Message) -> can.Message:
+    m = copy.copy(msg)
+    m.data = bytearray(msg.data)
+    return m

@@ -70,8 +70,10 @@ class CardRack:
         self._touched: set[int] = set()  # cards that handled a frame since their last step
         self._index = {id(c): i for i, c in enumerate(self.cards)}
         self._rx_empty = rx_empty(bus)
-        self._send_one = handing_sender(bus)
-        self._send_many: Callable[[list[can.Message]], None] | None = getattr(bus, "send_many", None)
+        # One call per tick (or lockstep burst): the bus's own send_many (Zenoh), the virtual bus's hand-over.
+        self._send_many: Callable[[list[can.Message]], None] | None = getattr(bus, "send_many", None) or (
+            handing_sender(bus)
+        )
         self.frames_received = 0
         self.frames_sent = 0
         self._held: list[tuple[MotorCard, can.Message]] | None = None  # `hold`: frames kept until `flush`
@@ -183,7 +185,7 @@ class CardRack:
             else:
                 self.frames_sent += len(out)
             return
-        send = self._send_one or self.bus.send
+        send = self.bus.send
         for card, msg in out:
             try:
                 send(msg)
