@@ -67,6 +67,8 @@ _PERIODIC_MC, _POLLING_MC, _BOOTLOADER = p.MsgClass.PERIODIC_MC, p.MsgClass.POLL
 _POSITION, _STATUS = p.Periodic.POSITION, p.Periodic.STATUS
 _POSITION_LEN = p.PERIODIC[p.Periodic.POSITION].length
 _POSITION_UNPACK = struct.Struct("<" + "".join(c for _, c in p.PERIODIC[p.Periodic.POSITION].fields)).unpack_from
+# A standard ID is a POSITION broadcast when all but its source bits are these (an ID above p.MAX_ID never is).
+_POSITION_ID, _SOURCE_BITS = (int(_PERIODIC_MC) << 8) | int(_POSITION), 0xF0
 
 
 class MotionControlError(RuntimeError):
@@ -150,12 +152,13 @@ class _BusListener(can.Listener):
 
     def __init__(self, bus: can.BusABC):
         self.bus = bus
-        self.listeners: list[Callable[[can.Message], None]] = []
+        # Each listener takes a chunk of frames, in arrival order.
+        self.listeners: list[Callable[[Sequence[can.Message]], None]] = []
         self.clocks: list[RobotTime] = []
         # The notifier hands over one frame; where the bus lets us, the rest of its burst is taken at once
-        # (`waiting_frames`). Frames from the boards are counted once per burst (when the receive queue is
-        # empty, where the bus can tell): one clock call, not one per frame; only the notifier's thread
-        # touches `_uncounted`.
+        # (`waiting_frames`) and handed on in chunks. Frames from the boards are counted once per chunk (when
+        # the receive queue is empty, where the bus can tell): one clock call, not one per frame; only the
+        # notifier's thread touches `_uncounted`.
         self._waiting = waiting_frames(bus)
         self._rx_empty = rx_empty(bus)
         self._uncounted = 0
@@ -163,7 +166,9 @@ class _BusListener(can.Listener):
         self.notifier.add_listener(self)  # once `notifier` is set: on_error uses it
 
     @classmethod
-    def attach(cls, bus: can.BusABC, listener: Callable[[can.Message], None], clock: RobotTime) -> _BusListener:
+    def attach(
+        cls, bus: can.BusABC, listener: Callable[[Sequence[can.Message]], None], clock: RobotTime
+    ) -> _BusListener:
         with cls._lock:
             shared = cls._by_bus.get(id(bus))
             if shared is None or shared.notifier.stopped:  # none yet, or its bus failed
@@ -174,7 +179,7 @@ class _BusListener(can.Listener):
                 shared.clocks = [*shared.clocks, clock]
             return shared
 
-    def detach(self, listener: Callable[[can.Message], None]) -> None:
+    def detach(self, listener: Callable[[Sequence[can.Message]], None]) -> None:
         with self._lock:
             self.listeners = [x for x in self.listeners if x != listener]
             if self.listeners:
@@ -184,26 +189,26 @@ class _BusListener(can.Listener):
         self.notifier.stop(5.0)
 
     def on_message_received(self, msg: can.Message) -> None:
-        if self._waiting is None:
-            self._take(msg)
-            return
-        burst = [msg]
-        while burst:  # what is waiting, a chunk at a time (frames that keep coming join a later chunk)
-            for m in burst:
-                self._take(m)
-            burst = self._waiting(MAX_UNCOUNTED)
+        chunk = [msg]
+        while chunk:  # what is waiting, a chunk at a time (frames that keep coming join a later chunk)
+            self._take(chunk)
+            chunk = self._waiting(MAX_UNCOUNTED) if self._waiting is not None else []
 
-    def _take(self, msg: can.Message) -> None:
+    def _take(self, chunk: list[can.Message]) -> None:
         for listener in self.listeners:
             try:
-                listener(msg)
+                listener(chunk)
             except Exception:  # one part's bug must not deafen the others
-                log.exception("CAN listener failed on %s", msg)
-        aid = msg.arbitration_id
-        if (  # p.from_board(msg), inlined: every received frame passes here
-            not (msg.is_extended_id or msg.is_error_frame) and 0 <= aid <= p.MAX_ID and (aid >> 4) & 0xF != p.HOST
-        ):
-            self._uncounted += 1
+                log.exception("CAN listener failed on %d frame(s) from %s", len(chunk), chunk[0])
+        boards = 0
+        for m in chunk:
+            aid = m.arbitration_id
+            if (  # p.from_board(m), inlined: every received frame passes here
+                not (m.is_extended_id or m.is_error_frame) and 0 <= aid <= p.MAX_ID and (aid >> 4) & 0xF != p.HOST
+            ):
+                boards += 1
+        if boards:
+            self._uncounted += boards
             if self._rx_empty is None or self._uncounted >= MAX_UNCOUNTED or self._rx_empty():
                 n, self._uncounted = self._uncounted, 0
                 for clock in self.clocks:
@@ -276,7 +281,8 @@ class MotionControl:
         self._replies: dict[tuple[int, int], tuple[int, p.Polling]] = {}
         self._found: dict[int, p.BoardInfo] = {}
         self.rx_errors: Counter[str] = Counter()  # malformed frames the host received, by kind
-        self._cond = threading.Condition()
+        self._mutex = threading.RLock()  # `_cond`'s lock, taken directly where every POSITION broadcast passes
+        self._cond = threading.Condition(self._mutex)
         self._reader: _BusListener | None = None
         self._opened_at = 0.0  # robot time
 
@@ -291,7 +297,7 @@ class MotionControl:
             self._rate.clear()
             self._last_bcast.clear()
             self.address_conflicts.clear()
-        self._reader = _BusListener.attach(self.bus, self._on_message, self.clock)
+        self._reader = _BusListener.attach(self.bus, self._on_frames, self.clock)
         try:
             for i, j in enumerate(self.joints):
                 lo, hi = p.limit_ticks(j.min, j.max, j.ticks_per_deg)
@@ -307,7 +313,7 @@ class MotionControl:
     def close(self) -> None:
         if self._reader is None:
             return
-        self._reader.detach(self._on_message)
+        self._reader.detach(self._on_frames)
         self._reader = None
 
     def __enter__(self) -> MotionControl:
@@ -318,7 +324,39 @@ class MotionControl:
 
     # ------------------------------------------------------------ receiving
 
+    def _on_frames(self, frames: Sequence[can.Message]) -> None:
+        """Received frames, in order: runs of well-formed POSITION broadcasts (nearly every frame) under one
+        lock, any other frame on its own."""
+        i, n = 0, len(frames)
+        while i < n:
+            with self._mutex:
+                i = self._positions(frames, i)
+            if i < n:
+                self._on_message(frames[i])
+                i += 1
+
+    def _positions(self, frames: Sequence[can.Message], i: int) -> int:
+        """Take the well-formed POSITION broadcasts from `frames[i]` on (what p.decode_position returns for
+        them, without its checks), the lock held; returns the index of the first other frame."""
+        boards = self._board_set
+        for k in range(i, len(frames)):
+            m = frames[k]
+            aid, data = m.arbitration_id, m.data
+            if (
+                aid & ~_SOURCE_BITS != _POSITION_ID
+                or m.is_extended_id
+                or m.is_error_frame
+                or m.is_remote_frame
+                or len(data) != _POSITION_LEN
+            ):
+                return k
+            board = (aid >> 4) & 0xF
+            if board in boards:
+                self._position(m.timestamp, board, *_POSITION_UNPACK(data, 0))
+        return len(frames)
+
     def _on_message(self, msg: can.Message) -> None:
+        """Any frame but a well-formed POSITION broadcast (`_positions` takes those)."""
         aid = msg.arbitration_id
         if msg.is_extended_id or msg.is_error_frame or not 0 <= aid <= p.MAX_ID:  # not p.standard(msg)
             return
@@ -326,12 +364,10 @@ class MotionControl:
         try:
             if cls == _PERIODIC_MC:
                 if low == _POSITION:
-                    data = msg.data
-                    if len(data) == _POSITION_LEN and not msg.is_remote_frame:
-                        # What p.decode_position returns for a well-formed frame, without its dict.
-                        self._on_position(msg.timestamp, (aid >> 4) & 0xF, *_POSITION_UNPACK(data, 0))
-                    else:
-                        self._on_position(msg.timestamp, *p.decode_position(msg))  # raises what is wrong
+                    stamp, (board, ticks0, ticks1) = msg.timestamp, p.decode_position(msg)  # raises what is wrong
+                    with self._mutex:
+                        if board in self._board_set:
+                            self._position(stamp, board, ticks0, ticks1)
                 elif low == _STATUS:
                     self._on_status(*p.decode_status(msg))
                 return
@@ -351,19 +387,17 @@ class MotionControl:
             return
         self.clock.notify()  # outside our lock: the clock looks at the replies under its own
 
-    def _on_position(self, stamp: float, board: int, ticks0: int, ticks1: int) -> None:
-        with self._cond:
-            if board not in self._board_set:
-                return
-            self._count_broadcast(stamp, board, ticks0, ticks1)
-            for i, ch, tpd in self._channels[board]:
-                deg = (ticks1 if ch else ticks0) / tpd
-                a_stamp = self._anchor_stamp[i]
-                if not stamp - a_stamp < SPEED_WINDOW:  # window complete, or the first frame (NaN)
-                    if stamp > a_stamp:
-                        self._speed[i] = (deg - self._anchor_deg[i]) / (stamp - a_stamp)
-                    self._anchor_deg[i], self._anchor_stamp[i] = deg, stamp
-                self._pos[i], self._stamp[i] = deg, stamp
+    def _position(self, stamp: float, board: int, ticks0: int, ticks1: int) -> None:
+        """One POSITION broadcast of one of our boards (the lock held)."""
+        self._count_broadcast(stamp, board, ticks0, ticks1)
+        for i, ch, tpd in self._channels[board]:
+            deg = (ticks1 if ch else ticks0) / tpd
+            a_stamp = self._anchor_stamp[i]
+            if not stamp - a_stamp < SPEED_WINDOW:  # window complete, or the first frame (NaN)
+                if stamp > a_stamp:
+                    self._speed[i] = (deg - self._anchor_deg[i]) / (stamp - a_stamp)
+                self._anchor_deg[i], self._anchor_stamp[i] = deg, stamp
+            self._pos[i], self._stamp[i] = deg, stamp
 
     def _count_broadcast(self, stamp: float, board: int, ticks0: int, ticks1: int) -> None:
         """Two boards at one address both broadcast POSITION: the board's rate doubles (a driver on a
