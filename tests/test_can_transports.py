@@ -30,7 +30,7 @@ from transport_rigs import (
 )
 from zenoh_peer import DATA, ECHO, PING, PONG, data_frame
 
-from drivers.can.bus import BusOpenError, make_bus, send_all
+from drivers.can.bus import BusOpenError, handing_sender, make_bus, send_all
 from drivers.can.card import cards_for
 from drivers.can.config import JointConfig
 from drivers.can.rack import CardRack
@@ -473,3 +473,27 @@ class TestSocketcan(MotionControlContract):
             host_bus.shutdown()
             cards_bus.shutdown()
         assert rack.error is None
+
+
+def test_the_virtual_bus_hand_over_delivers_a_burst_in_order_and_names_a_full_queue():
+    """`handing_sender`: the first receiver gets the frames themselves, another equal copies; a bounded
+    receive queue takes what fits, and the sender hears that some did not go."""
+    channel = f"handover-{time.monotonic_ns()}"
+    with (
+        can.Bus(interface="virtual", channel=channel, preserve_timestamps=True) as tx,
+        can.Bus(interface="virtual", channel=channel, preserve_timestamps=True) as first,
+        can.Bus(interface="virtual", channel=channel, preserve_timestamps=True, rx_queue_size=3) as small,
+    ):
+        send_many = handing_sender(tx)
+        burst = [
+            can.Message(arbitration_id=0x100 + i, data=[i], is_extended_id=False, timestamp=7.0 + i) for i in range(5)
+        ]
+        with pytest.raises(can.CanOperationError, match="one or more recipients"):
+            send_many(burst)
+        got = [first.recv(0) for _ in range(5)]
+        assert [m is b for m, b in zip(got, burst, strict=True)] == [True] * 5 and first.recv(0) is None
+        kept = [small.recv(0) for _ in range(3)]
+        assert [(m.arbitration_id, bytes(m.data), m.timestamp) for m in kept] == [
+            (0x100 + i, bytes([i]), 7.0 + i) for i in range(3)
+        ]
+        assert all(m is not b and m.is_rx for m, b in zip(kept, burst, strict=False)) and small.recv(0) is None
