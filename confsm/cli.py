@@ -23,9 +23,7 @@ import argparse
 import contextlib
 import importlib
 import logging
-import signal
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -44,6 +42,7 @@ from confsm.run_folder import RunFolderError
 from drivers.can.bus import BusOpenError
 from drivers.config import ConfigError
 from drivers.robot import RobotConfig, load_robot
+from drivers.teardown import stop_on_signals
 
 if TYPE_CHECKING:
     import zenoh
@@ -57,11 +56,7 @@ log = logging.getLogger("confsm")
 
 def wait_for_signal() -> None:
     """Block until SIGINT or SIGTERM."""
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    while not stop.wait(0.5):
-        pass
+    stop_on_signals().wait()
 
 
 def watch_clients(session: zenoh.Session, robot: str, own: str = "sim") -> LivelinessWatcher:

@@ -42,16 +42,15 @@ from __future__ import annotations
 
 import argparse
 import copy
-import signal
 import ssl
 import sys
-import threading
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from drivers import config
+from drivers.teardown import stop_on_signals
 
 KEY_GROUPS = {
     "can": "can/{channel}/**",
@@ -464,13 +463,10 @@ def main(argv: list[str] | None = None) -> int:
     except (config.ConfigError, ValueError, zenoh.ZError) as e:
         print(f"zenoh router: {e}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     try:
         print(f"zenoh router: {robot.name} on {', '.join(args.router)} ({robot.zenoh.security}): ready", flush=True)
-        while not stop.wait(1.0):
-            pass
+        stop.wait()
     finally:
         session.close()
     return 0

@@ -1,8 +1,11 @@
 """Teardown helpers shared by the classes that hold resources: the `with` protocol of anything with a
-`close()`, and releasing resources held in optional attributes."""
+`close()`, releasing resources held in optional attributes, and the daemons' stop on SIGINT or SIGTERM."""
 
 from __future__ import annotations
 
+import os
+import signal
+import threading
 from typing import TypeVar
 
 _C = TypeVar("_C", bound="Closing")
@@ -30,3 +33,27 @@ def release(owner: object, *steps: tuple[str, str]) -> None:
         if resource is not None:
             getattr(resource, method)()
             setattr(owner, attr, None)
+
+
+def stop_on_signals(*signals: int) -> threading.Event:
+    """An event set once one of `signals` (default: SIGINT, SIGTERM) arrives; call from the main thread.
+
+    The Python handler does not set it: that handler runs in the main thread, which may be inside the
+    event's own `wait()` holding its lock, and `set()` would deadlock there (a daemon that never exits).
+    The interpreter's C handler writes each signal's number to a pipe (`signal.set_wakeup_fd`); a thread
+    reads it and sets the event."""
+    wanted = frozenset(signals or (signal.SIGINT, signal.SIGTERM))
+    stop = threading.Event()
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+    signal.set_wakeup_fd(w)
+    for sig in wanted:
+        signal.signal(sig, lambda *_: None)  # a Python handler: the signal no longer kills, and reaches the pipe
+
+    def watch() -> None:
+        while got := os.read(r, 64):
+            if wanted.intersection(got):  # other signals with Python handlers (SIGUSR1) write there too
+                stop.set()
+
+    threading.Thread(target=watch, name="signals", daemon=True).start()
+    return stop

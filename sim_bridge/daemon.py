@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import signal
 import sys
 import threading
 import time
@@ -46,7 +45,7 @@ from drivers.config import ConfigError
 from drivers.liveliness import LivelinessWatcher, declare_alive
 from drivers.lockstep import LockstepServer
 from drivers.robot import RobotConfig, load_robot
-from drivers.teardown import release
+from drivers.teardown import release, stop_on_signals
 from drivers.zenoh_session import open_session
 from sim_bridge.world import World
 
@@ -304,9 +303,7 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
     )
     logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL's notes on optional accelerators
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     try:
         robot_cfg = load_robot(args.robot, args.set)
         bridge = SimBridge(robot_cfg).start()

@@ -6,10 +6,8 @@ python tools/zenoh_router.py tcp/127.0.0.1:7447    # prints "ready", runs until 
 from __future__ import annotations
 
 import select
-import signal
 import subprocess
 import sys
-import threading
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -26,12 +24,11 @@ def start_router(endpoint: str, timeout: float = 30.0) -> subprocess.Popen:
 
 def main(endpoint: str) -> None:
     sys.path.insert(0, str(ROOT))
+    from drivers.teardown import stop_on_signals
     from drivers.zenoh_session import ZenohConfig, open_session
 
     session = open_session(ZenohConfig(mode="router", listen=[endpoint]))
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     print("ready", flush=True)
     stop.wait()
     session.close()

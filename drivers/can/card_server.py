@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import signal
 import sys
 import threading
 from collections.abc import Callable, Iterable
@@ -29,6 +28,7 @@ from drivers.can.config import JointConfig
 from drivers.can.rack import CardRack
 from drivers.config import ConfigError
 from drivers.robot import RobotConfig, load_robot
+from drivers.teardown import stop_on_signals
 
 
 class FollowerJoint:
@@ -123,9 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, ValueError) as e:
         print(f"card_server: {e}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     boards = ", ".join(str(c.address) for c in cards)
     print(f"card_server: {cfg.name}: boards {boards} on {cfg.can.bus}", file=sys.stderr)
     serve(cfg.can.bus, cards, stop, commands=sys.stdin, ready=lambda: print("ready", flush=True))
