@@ -6,10 +6,8 @@ import signal
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-WAIT = 20.0
+from transport_rigs import ROOT, WAIT, readline
 
 # A main thread that spends nearly all its time inside the event's wait(), where a handler that set the
 # event itself could deadlock; SIGUSR1 has a Python handler of its own and must not stop it.
@@ -36,14 +34,14 @@ def test_a_daemon_stops_on_sigterm_and_not_on_another_handled_signal():
         [sys.executable, "-c", SCRIPT], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
     )
     try:
-        assert proc.stdout.readline().strip() == "ready"
+        assert readline(proc).strip() == "ready"
         proc.send_signal(signal.SIGUSR1)
-        assert proc.stdout.readline().strip() == "usr1"
+        assert readline(proc).strip() == "usr1"
         proc.stdin.write("go\n")
         proc.stdin.flush()
-        assert proc.stdout.readline().strip() == "still running"
+        assert readline(proc).strip() == "still running"
         proc.send_signal(signal.SIGTERM)
-        assert proc.stdout.readline().strip() == "stopped"
+        assert readline(proc).strip() == "stopped"
         assert proc.wait(WAIT) == 0
     finally:
         proc.kill()
