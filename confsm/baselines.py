@@ -5,8 +5,8 @@ its inverse is the stored posture whose hand point is nearest the goal. It answe
 posture, so the redundancy of the arm does not average the answer away (Rolf, Steil & Gienger 2010;
 Baranes & Oudeyer 2013). Both baselines run through the environment protocol (`confsm/env.py`): a
 posture is reached by the displacement `q* - q` from the current joint positions, clipped by the
-environment to the joint limits; the postures come from the environment's transitions
-(`confsm.planar.PostureTransition`).
+environment to the joint limits; the postures come from the environment's transitions (`Transition.q_next`:
+an environment with the `POSTURE` capability, checked at start).
 
 - `motor_babbling`: postures uniform in the task's joint box (`TaskConfig.joint_low/high`);
 - `goal_babbling`: after `nn_bootstrap` random postures, a goal uniform over the state range, the

@@ -9,8 +9,11 @@
 - `confsm record ROBOT.yaml --out FILE.mcap`, `confsm replay FILE.mcap`: MCAP recordings of a robot
   (`confsm/record.py`); `confsm view ROBOT.yaml`: a live Rerun view (`confsm/view.py`).
 
-Exit status: 0 done; 2 a config or run-folder error (one line naming the file and the field, nothing
-started); 3 the robot side is gone (`on_robot_lost: exit`, or none came up): `--resume` continues the run.
+Exit status: 0 done; 2 a config or run-folder error, a missing file or a missing extra (one line naming
+the file and the field, or the extra to install; nothing started); 3 the robot side is gone
+(`on_robot_lost: exit`, or none came up: `--resume` continues the run; `record`: nothing received);
+130 / 143 stopped by SIGINT / SIGTERM, in one line saying what was kept (`main` handles both itself, also
+in a background job of a script, which inherits SIGINT ignored).
 
 A run folder stands alone: its `config.yaml` names `robot.yaml` beside it (the robot config with every
 override applied) and the held-out sets by absolute path, so `confsm run RUN/config.yaml --out NEW`
@@ -23,12 +26,16 @@ import argparse
 import contextlib
 import importlib
 import logging
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from confsm import progress
 from confsm.compose import (
+    check_host,
     find_heldouts,
     learner_zenoh,
     load_experiment_args,
@@ -41,10 +48,13 @@ from confsm.robot_watch import EXIT_ROBOT_LOST, RobotLost
 from confsm.run_folder import RunFolderError
 from drivers.can.bus import BusOpenError
 from drivers.config import ConfigError
+from drivers.extras import extra_for
 from drivers.robot import RobotConfig, load_robot
 from drivers.teardown import stop_on_signals
 
 if TYPE_CHECKING:
+    from types import FrameType
+
     import zenoh
 
     from confsm.config import ExperimentConfig
@@ -54,9 +64,41 @@ if TYPE_CHECKING:
 log = logging.getLogger("confsm")
 
 
-def wait_for_signal() -> None:
-    """Block until SIGINT or SIGTERM."""
-    stop_on_signals().wait()
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class Interrupted(BaseException):
+    """SIGINT or SIGTERM (`signum`), raised in the main thread wherever it is, a wait in robot time included,
+    by the handler `main` installs. A BaseException, like KeyboardInterrupt: no `except Exception` keeps it."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+_raised: list[int] = []  # the stop signal raised as Interrupted: one, so that its teardown runs to its end
+RETRY_S = 0.05  # wall s after which a signal that came during an import is raised again
+
+
+def _interrupt(signum: int, frame: FrameType | None) -> None:
+    """The handler of SIGINT and SIGTERM: raises Interrupted, once."""
+    if _raised:
+        return  # the first one is on its way out, closing files and stopping the world: let it
+    if _importing(frame):
+        # An exception raised inside an import can be lost (in compile()) or turned into an ImportError (a
+        # C extension's init): the signal comes again once the import is done.
+        threading.Timer(RETRY_S, signal.pthread_kill, (threading.main_thread().ident, signum)).start()
+        return
+    _raised.append(signum)
+    raise Interrupted(signum)
+
+
+def _importing(frame: FrameType | None) -> bool:
+    while frame is not None:
+        if frame.f_code.co_filename.startswith("<frozen importlib"):
+            return True
+        frame = frame.f_back
+    return False
 
 
 def watch_clients(session: zenoh.Session, robot: str, own: str = "sim") -> LivelinessWatcher:
@@ -75,21 +117,27 @@ def watch_clients(session: zenoh.Session, robot: str, own: str = "sim") -> Livel
 
 def cmd_sim(args: argparse.Namespace) -> int:
     robot_cfg = load_robot(args.robot, args.set)
+    if robot_cfg.sim and "sync" not in robot_cfg.sim:  # free for loggers and viewers, lockstep for learners
+        robot_cfg = load_robot(args.robot, [*args.set, "sim.sync=auto"])
     return serve_robot_side(robot_cfg, f"confsm sim: {robot_cfg.name} up ({robot_cfg.driver}, bus {robot_cfg.can.bus})")
 
 
 def serve_robot_side(robot_cfg: RobotConfig, up: str) -> int:
     """Start the robot side, say `up`, log learners coming and going, and run until SIGINT or SIGTERM."""
+    stop = stop_on_signals()
     driver = start_robot_side(robot_cfg)
     print(up, flush=True)
-    watcher = watch_clients(driver.session, robot_cfg.name) if getattr(driver, "session", None) else None
+    watcher = watch_clients(driver.session, robot_cfg.name)
     try:
-        wait_for_signal()
+        while not stop.is_set() and not driver.wait(0.2):  # a signal, or the robot side's own loop ended
+            pass
     finally:
-        if watcher is not None:
-            watcher.close()
+        watcher.close()
         driver.stop()
-    return 0
+    if driver.error is not None:
+        print(f"confsm: {robot_cfg.name}: robot side failed: {driver.error!r}", file=sys.stderr, flush=True)
+        return 1
+    return 128 + stop.signum if stop.signum else 0
 
 
 REAL_DRIVER = "drivers.real:RealRobot"  # `confsm robot`'s driver when a robot config names none
@@ -148,13 +196,14 @@ def same_config(path: Path, cfg: ExperimentConfig) -> bool:
 
 def run_learner(args: argparse.Namespace, embedded: bool) -> int:
     exp_path, exp, robot_over = load_experiment_args(args)
-    out = Path(args.out) if args.out else default_out(exp.name)
+    args.out = args.out or str(default_out(exp.name))  # named in the line of an interrupt (`stopped_at`)
+    out = Path(args.out)
     what = "embedded run" if embedded else "learner"
     print(f"confsm: {exp.name}: starting the {what}, run folder {out}", file=sys.stderr, flush=True)
     if args.resume and not out.exists():
         raise ConfigError(str(out), "--out", "an existing run folder to resume", str(out))
     from confsm.metrics import make_evaluators
-    from confsm.run_folder import CONFIG, STORE
+    from confsm.run_folder import CONFIG, STORE, saved_world
 
     robot = resolve_robot(exp, exp_path, robot_over, embedded)
     kept = standalone(exp, exp_path, robot)
@@ -165,13 +214,14 @@ def run_learner(args: argparse.Namespace, embedded: bool) -> int:
 
         out.mkdir(parents=True, exist_ok=True)
         (out / ROBOT_FILE).write_text(yaml.safe_dump(robot_dict(robot), sort_keys=False))
-    heldouts = find_heldouts(exp, exp_path)
-    say = (lambda m: print(m, file=sys.stderr, flush=True)) if not getattr(args, "quiet", False) else None
+    heldouts = find_heldouts(exp, exp_path, robot)
+    say = progress.say if not getattr(args, "quiet", False) else None
     resume = args.resume
     while True:
         try:
             with contextlib.ExitStack() as stack:
-                envs, threads = open_environments(exp, exp_path, robot_over, embedded, stack)
+                world_state = saved_world(out) if resume else None  # the world the last checkpoint saw
+                envs, threads = open_environments(exp, exp_path, robot_over, embedded, stack, world_state)
                 where = f"robot {robot.name} connected" if robot is not None else f"{exp.environment} environment up"
                 print(f"confsm: {where}, task(s) {', '.join(envs)}", file=sys.stderr, flush=True)
                 evaluators = make_evaluators(exp, heldouts, envs, out, progress=say)
@@ -187,11 +237,14 @@ def run_learner(args: argparse.Namespace, embedded: bool) -> int:
                 from confsm.experiment import run_experiment  # torch: seconds, after the robot was found
 
                 watch = getattr(envs, "watch", None)
-                run_experiment(kept, envs, out, resume=resume, evaluators=evaluators, threads=threads, robot=watch)
+                world = getattr(envs, "world", None)
+                run_experiment(
+                    kept, envs, out, resume=resume, evaluators=evaluators, threads=threads, robot=watch, world=world
+                )
             break
         except RobotLost as e:
             if not e.said:
-                print(e, file=sys.stderr, flush=True)
+                progress.say(str(e))
             if exp.on_robot_lost == "exit" or not e.said:
                 return EXIT_ROBOT_LOST
             resume = (out / STORE).exists()  # every step taken is in the store: go on from it
@@ -231,50 +284,122 @@ def _finish_record(out: McapLog, store_path: Path) -> None:
     print(f"confsm: recorded {out.path} ({out.path.stat().st_size} bytes: {counts})", flush=True)
 
 
+def stopped_at(out: Path) -> str:
+    """The line of an interrupted run or learner: the last step committed to its store in `out`, else its
+    last checkpoint (read without torch: a signal may come before the learner imported it)."""
+    import sqlite3
+
+    from confsm.run_folder import CHECKPOINT_GLOB, CHECKPOINTS, STORE
+
+    if not out.exists():
+        return f"confsm: interrupted before the run folder {out} was made; nothing to resume"
+    found = sorted((out / CHECKPOINTS).glob(CHECKPOINT_GLOB))
+    saved = int(found[-1].stem.rsplit("_", 1)[1]) if found else None
+    last = None
+    if (out / STORE).exists():
+        try:
+            db = sqlite3.connect(f"file:{out / STORE}?mode=ro", uri=True, timeout=5)
+            try:
+                last = db.execute("SELECT epoch, step FROM samples ORDER BY id DESC LIMIT 1").fetchone()
+            finally:
+                db.close()
+        except sqlite3.Error:
+            pass  # a store the signal caught being made holds no step
+    resume = f"--resume continues it (run folder {out})"
+    if last is not None and (saved is None or last[0] > saved):
+        return f"confsm: interrupted after epoch {last[0]}, step {last[1] + 1}; {resume}"
+    if saved is not None:
+        return f"confsm: interrupted after epoch {saved}; {resume}"
+    return f"confsm: interrupted before epoch 0 was saved; --resume starts it again (run folder {out})"
+
+
+def interrupted_line(command: str, args: argparse.Namespace | None) -> str:
+    """What `command` says when a signal stopped it (record, replay and view say it themselves)."""
+    out = getattr(args, "out", None)
+    if command in ("run", "learn"):
+        return stopped_at(Path(out)) if out else "confsm: interrupted before the run started; nothing to resume"
+    if command == "compare" and out:
+        return f"confsm compare: interrupted; the runs in flight were stopped, the same command resumes them ({out})"
+    return f"confsm {command}: interrupted" if command else "confsm: interrupted"
+
+
+def _counts(counts: dict[str, int]) -> str:
+    return ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
+
+
 def cmd_record(args: argparse.Namespace) -> int:
-    from confsm.record import record_robot
+    from confsm.record import NothingReceived, record_robot
     from confsm.vision import MarkerConfig
     from drivers.can.bus import make_bus
     from drivers.zenoh_session import open_session
 
     robot = load_robot(args.robot, args.set)
-    session = open_session(learner_zenoh(robot.zenoh))
+    stop = stop_on_signals()  # from here a signal ends the recording, which closes its file
+    zenoh_cfg = learner_zenoh(robot.zenoh)
+    session = open_session(zenoh_cfg)
     bus = make_bus(robot.can.bus)
     try:
         until = "Ctrl-C ends" if args.duration is None else f"for {args.duration:g} s"
-        print(f"confsm record: {robot.name} to {args.out} ({until})", file=sys.stderr, flush=True)
-        counts = record_robot(robot, args.out, args.duration, session, bus, MarkerConfig())
+        progress.say(f"confsm record: {robot.name} to {args.out} ({until})")
+        counts = record_robot(robot, args.out, args.duration, session, bus, MarkerConfig(), stop)
+    except NothingReceived as e:
+        where = ", ".join(zenoh_cfg.connect) or "the local Zenoh network"
+        bus_cfg = robot.can.bus
+        progress.say(
+            f"confsm record: nothing received from robot {robot.name} on {where} and CAN bus "
+            f"{bus_cfg.get('interface')} {bus_cfg.get('channel')} within {e.within:g} s (is its side up?); "
+            "no file written"
+        )
+        return EXIT_ROBOT_LOST
     finally:
         bus.shutdown()
         session.close()
     size = Path(args.out).stat().st_size
-    print(
-        f"confsm: recorded {args.out} ({size} bytes: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())) + ")"
-    )
+    if stop.signum:
+        progress.say(f"confsm record: interrupted; wrote {args.out} ({sum(counts.values())} messages, {size} bytes)")
+        return 128 + stop.signum
+    print(f"confsm: recorded {args.out} ({size} bytes: {_counts(counts)})")
     return 0
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
+    from mcap.exceptions import McapError
+
     from confsm.record import read_robot_config, replay
     from drivers import config as _config
     from drivers.can.bus import make_bus
     from drivers.zenoh_session import open_session
 
-    robot = read_robot_config(args.file)
-    if robot is None:
-        raise ConfigError(args.file, "metadata.robot", "a recording made by confsm record", None)
-    if args.set:
-        data = _config.apply_overrides(robot_dict(robot), args.set)
-        robot = _config.from_dict(RobotConfig, data, source=args.file)
-    session = open_session(robot.zenoh)  # listens where the robot would
-    bus = make_bus(robot.can.bus)
+    if not Path(args.file).is_file():
+        progress.say(f"confsm replay: no such file: {args.file}")
+        return 2
+    stop = stop_on_signals()  # from here a signal ends the replay between two messages
     try:
-        speed = None if args.speed == 0 else args.speed
-        sent = replay(args.file, session, bus, robot=args.robot, speed=speed, robot_cfg=robot)
-    finally:
-        bus.shutdown()
-        session.close()
-    print("confsm replay: sent " + ", ".join(f"{k} {v}" for k, v in sorted(sent.items())), flush=True)
+        robot = read_robot_config(args.file)
+        if robot is None:
+            raise ConfigError(args.file, "metadata.robot", "a recording made by confsm record", None)
+        if args.set:
+            data = _config.apply_overrides(robot_dict(robot), args.set)
+            robot = _config.from_dict(RobotConfig, data, source=args.file)
+        check_host(robot, listen=True)
+        session = open_session(robot.zenoh)  # listens where the robot would
+        bus = make_bus(robot.can.bus)
+        try:
+            speed = None if args.speed == 0 else args.speed
+            pace = "as fast as it goes" if speed is None else f"at {speed:g} x robot time"
+            progress.say(f"confsm replay: {args.file} as robot {args.robot or robot.name}, {pace} (Ctrl-C ends)")
+            sent = replay(args.file, session, bus, robot=args.robot, speed=speed, stop=stop, robot_cfg=robot)
+        finally:
+            bus.shutdown()
+            session.close()
+    except McapError as e:
+        why = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
+        progress.say(f"confsm replay: {args.file}: not a readable MCAP file ({why})")
+        return 2
+    if stop.signum:
+        progress.say(f"confsm replay: interrupted; sent {_counts(sent)}")
+        return 128 + stop.signum
+    print(f"confsm replay: sent {_counts(sent)}", flush=True)
     return 0
 
 
@@ -284,23 +409,23 @@ def cmd_view(args: argparse.Namespace) -> int:
     from drivers.zenoh_session import open_session
 
     robot = load_robot(args.robot, args.set)
+    stop = stop_on_signals()  # from here a signal ends the view, which closes its stream
     session = open_session(learner_zenoh(robot.zenoh))
     bus = make_bus(robot.can.bus)
-    rec = open_stream(f"confsm-{robot.name}", args.save)
     try:
+        rec = open_stream(f"confsm-{robot.name}", args.save)
         with RobotView(rec, robot, session, bus) as view:
-            try:
-                if args.duration is None:
-                    wait_for_signal()
-                else:
-                    time.sleep(args.duration)
-            except KeyboardInterrupt:
-                pass
+            until = "Ctrl-C ends" if args.duration is None else f"for {args.duration:g} s"
+            progress.say(f"confsm view: {robot.name} ({until})")
+            stop.wait(args.duration)
         close_stream(rec)
     finally:
         bus.shutdown()
         session.close()
-    print("confsm view: logged " + ", ".join(f"{k} {v}" for k, v in sorted(view.counts.items())), flush=True)
+    if stop.signum:
+        progress.say(f"confsm view: interrupted; logged {_counts(view.counts)}")
+        return 128 + stop.signum
+    print(f"confsm view: logged {_counts(view.counts)}", flush=True)
     return 0
 
 
@@ -402,20 +527,37 @@ SWITCH_INTERVAL = 0.0002
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; every failure a user can cause is one line on stderr and an exit status (above)."""
     sys.setswitchinterval(SWITCH_INTERVAL)
+    # Handlers of our own, installed first: a job started with `&` by a script inherits SIGINT ignored (it
+    # would run on), and Python's default makes Ctrl-C a KeyboardInterrupt traceback.
+    _raised.clear()
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, _interrupt)
     words = sys.argv[1:] if argv is None else argv
-    args = build_parser(full=any(w in ("report", "compare", "-h", "--help") for w in words)).parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
-    )
-    logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL's INFO note on optional accelerators
+    command = next((w for w in words if not w.startswith("-")), "")
+    args = None
     try:
+        args = build_parser(full=command in ("report", "compare")).parse_args(argv)
+        logging.basicConfig(
+            level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
+        )
+        logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL's INFO note on optional accelerators
         return args.func(args)
+    except Interrupted as e:
+        progress.say(interrupted_line(command, args))
+        return 128 + e.signum
     except ConfigError as e:
-        print(f"confsm: config error: {e}", file=sys.stderr)
+        progress.say(f"confsm: config error: {e}")
         return 2
     except (RunFolderError, BusOpenError) as e:
-        print(f"confsm: {e}", file=sys.stderr)
+        progress.say(f"confsm: {e}")
+        return 2
+    except ModuleNotFoundError as e:
+        extra = extra_for(e)
+        if extra is None:
+            raise  # not a module of an extra: a broken install, its traceback says more
+        progress.say(f"confsm: {command} needs the [{extra}] extra ({e}): pip install 'confsm[{extra}]'")
         return 2
 
 

@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import signal
 import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import as_completed
@@ -43,6 +42,7 @@ from confsm.run_folder import CONFIG, read_config, read_metrics
 from confsm.runners import CliRunner, InProcessRunner, Runner, RunSpec, open_executor, run_one
 from confsm.state_space import state_unit
 from confsm.stats import aggregate, curve, samples_to_threshold, sign_flip_test
+from drivers.config import ConfigError
 
 # Exploration overrides per arm (applied to every task). `literal` is the paper's James rule as
 # written; the least-confident arms are what its next sentence describes, without and with the
@@ -105,10 +105,11 @@ def parse_arms(spec: str, experiment: str | Path) -> list[Arm]:
         if item in ARMS:
             sets = [f"tasks.{t}.exploration.{k}={json.dumps(v)}" for t in tasks for k, v in ARMS[item].items()]
             arms.append(Arm(item, experiment, sets))
-        elif item.endswith((".yaml", ".yml")) and Path(item).exists():
+        elif item.endswith((".yaml", ".yml")):
+            load_experiment(item)  # a missing or broken file: a ConfigError naming it, before any run starts
             arms.append(Arm(Path(item).stem, Path(item)))
         else:
-            raise ValueError(f"arm {item!r}: not one of {sorted(ARMS)} nor an experiment YAML file")
+            raise ConfigError("", "--arms", f"arm names {sorted(ARMS)} or experiment YAML files", item)
     if len({a.name for a in arms}) < len(arms):
         raise ValueError(f"arms named twice in {spec!r}")
     return arms
@@ -169,8 +170,10 @@ def compare(
     progress(f"{len(specs)} runs ({len(arms)} arms x {len(seeds)} seeds), {where}")
     outcome = {}
     with open_executor(runner, jobs, scheduler) as pool:
-        futures = [pool.submit(run_one, runner, s, retries) for s in specs]
-        try:
+        futures = []
+        try:  # from the first submit: a signal while they are submitted stops the runs already started too
+            for s in specs:
+                futures.append(pool.submit(run_one, runner, s, retries))
             for f in as_completed(futures):
                 arm, seed, what = f.result()
                 outcome[(arm, seed)] = what
@@ -419,8 +422,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    # SIGTERM as Ctrl-C, so that the runs in flight are killed, not orphaned.
-    signal.signal(signal.SIGTERM, signal.default_int_handler)
     arms = parse_arms(args.arms, args.experiment)
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     runner = InProcessRunner() if args.in_process else CliRunner(args.timeout)

@@ -13,11 +13,18 @@ import contextlib
 import dataclasses
 import logging
 import socket
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from confsm.config import BUILTIN_ENVIRONMENTS, ExperimentConfig, environment_entry_points, load_experiment
-from confsm.env import Environment, FreeThreads, TaskThreads
+from confsm.config import (
+    BUILTIN_ENVIRONMENTS,
+    ROBOT_ENVIRONMENTS,
+    ExperimentConfig,
+    environment_entry_points,
+    load_experiment,
+)
+from confsm.env import CAPABILITIES, Environment, FreeThreads, TaskThreads, declared
 from confsm.robot_watch import RobotWatch
 from drivers.clock import Clock
 from drivers.config import ConfigError
@@ -118,60 +125,144 @@ def load_experiment_args(args: argparse.Namespace) -> tuple[Path, ExperimentConf
     return exp_path, load_experiment(exp_path, exp_over), robot_over
 
 
-def find_heldouts(exp: ExperimentConfig, exp_path: Path) -> dict:
-    """The tasks' held-out sets for the metrics; none (and a warning) when they were never built."""
-    from confsm.heldout import load_heldouts
+def find_heldouts(exp: ExperimentConfig, exp_path: Path, robot: RobotConfig | None = None) -> dict:
+    """The tasks' held-out sets for the metrics (`load_heldouts`); none, and a one-line warning, when they were
+    never built, and on a robot none for a task whose set was built on another body (`foreign_heldout`: a
+    real robot evaluates on a set of its own or on none). `robot`: the robot config the run resolved (with
+    `--set robot.*`), else the experiment's."""
+    from confsm.heldout import foreign_heldout, heldout_path, load_heldouts
 
     try:
-        return load_heldouts(exp, exp_path)
+        sets = load_heldouts(exp, exp_path)
     except FileNotFoundError as e:
         log.warning("no held-out metrics: %s", e)
         return {}
+    if exp.environment not in ROBOT_ENVIRONMENTS:
+        return sets
+    robot = robot or load_robot(exp_path.parent / exp.robot, exp.robot_overrides)
+    for name in list(sets):
+        why = foreign_heldout(sets[name], robot)
+        if why is not None:
+            del sets[name]
+            log.warning(
+                "no held-out metrics for task %s: %s was %s; build one there with `confsm heldout` and name it "
+                "in tasks.%s.evaluation.heldout",
+                name,
+                heldout_path(exp, exp_path, name),
+                why,
+                name,
+            )
+    return sets
 
 
 def open_environments(
-    exp: ExperimentConfig, exp_path: Path, robot_over: list[str], embedded: bool, stack: contextlib.ExitStack
+    exp: ExperimentConfig,
+    exp_path: Path,
+    robot_over: list[str],
+    embedded: bool,
+    stack: contextlib.ExitStack,
+    world_state: bytes | None = None,
 ) -> tuple[dict[str, Environment], TaskThreads]:
     """One environment per task, and how their threads share the robot (`TaskThreads`); closed with `stack`.
 
     `exp.environment` names them: `robot` (the HAL, `open_robot`), `planar` (the numpy arm), or a factory
     loaded by name like a python-can interface: a built-in alias (`direct`), an entry point of the group
-    `confsm.environments`, or `package.module:Class`. The factory is called as `factory(exp, exp_path)`
+    `confsm.environments`, or `package.module:Class` importable from `sys.path` (the user's PYTHONPATH; a
+    run folder's config.yaml names it the same way). The factory is called as `factory(exp, exp_path)`
     (`robot_overrides` and `--set robot.X=V` come in `exp.robot_overrides`) and returns a mapping
     {task: Environment}; the mapping's `close()` (else each environment's) runs with `stack`, and its
-    `threads` attribute, if any, is the `TaskThreads` (else `FreeThreads`).
+    `threads` attribute, if any, is the `TaskThreads` (else `FreeThreads`). What the tasks' options and
+    evaluators need of their environments is checked before anything moves (`check_environments`; for the
+    HAL, whose capabilities are its class's, before the robot side starts or a board goes to position mode).
+    `world_state` (a resume's, `confsm.run_folder.saved_world`) is loaded into a robot's world before the
+    learner connects to it (`open_robot`).
     """
+    if exp.environment == "robot":
+        from confsm.hal_env import HalEnvironment
+
+        check_capabilities(exp, exp_path, lambda _: declared(HalEnvironment))
+        return open_robot(resolve_robot(exp, exp_path, robot_over, embedded), exp, embedded, stack, world_state)
     if exp.environment == "planar":
         from confsm.planar import make_planar_envs
 
-        return make_planar_envs(exp), FreeThreads()
-    if exp.environment != "robot":
-        factory = load_environment_factory(exp.environment, exp_path)
-        if robot_over:
-            exp = dataclasses.replace(exp, robot_overrides=[*exp.robot_overrides, *robot_over])
-        envs = factory(exp, exp_path)
-        close = getattr(envs, "close", None)
-        if callable(close):
-            stack.callback(close)
-        else:
-            for env in envs.values():
-                stack.callback(env.close)
-        missing = sorted(set(exp.tasks) - set(envs))
-        if missing:
+        envs, threads = make_planar_envs(exp), FreeThreads()
+    else:
+        envs, threads = open_factory(exp, exp_path, robot_over, stack)
+    check_environments(exp, exp_path, envs)
+    return envs, threads
+
+
+def open_factory(
+    exp: ExperimentConfig, exp_path: Path, robot_over: list[str], stack: contextlib.ExitStack
+) -> tuple[dict[str, Environment], TaskThreads]:
+    """The environments of the factory `exp.environment` names (`open_environments`)."""
+    factory = load_environment_factory(exp.environment, exp_path)
+    if robot_over:
+        exp = dataclasses.replace(exp, robot_overrides=[*exp.robot_overrides, *robot_over])
+    envs = factory(exp, exp_path)
+    close = getattr(envs, "close", None)
+    if callable(close):
+        stack.callback(close)
+    else:
+        for env in envs.values():
+            stack.callback(env.close)
+    missing = sorted(set(exp.tasks) - set(envs))
+    if missing:
+        raise ConfigError(
+            str(exp_path),
+            "environment",
+            f"a factory giving every task an environment (no {missing})",
+            exp.environment,
+        )
+    return {name: envs[name] for name in exp.tasks}, getattr(envs, "threads", None) or FreeThreads()
+
+
+def check_environments(exp: ExperimentConfig, exp_path: Path, envs: Mapping[str, Any]) -> None:
+    """Each task's environment is a `confsm.env.Environment` (else a ConfigError naming the experiment file,
+    `environment` and the members it lacks) with the capabilities its task needs (`check_capabilities`)."""
+    for name in exp.tasks:
+        env = envs[name]
+        if not isinstance(env, Environment):
+            members = {*Environment.__annotations__, *(m for m in vars(Environment) if not m.startswith("_"))}
+            lacks = sorted(m for m in members if not hasattr(env, m))
             raise ConfigError(
                 str(exp_path),
                 "environment",
-                f"a factory giving every task an environment (no {missing})",
+                f"a factory giving task {name} a confsm.env.Environment ({type(env).__name__} has no {lacks}: "
+                "subclass confsm.env.Environment)",
                 exp.environment,
             )
-        return {name: envs[name] for name in exp.tasks}, getattr(envs, "threads", None) or FreeThreads()
-    return open_robot(resolve_robot(exp, exp_path, robot_over, embedded), exp, embedded, stack)
+    check_capabilities(exp, exp_path, lambda name: declared(envs[name]))
+
+
+def check_capabilities(
+    exp: ExperimentConfig, exp_path: Path, declared_by: Callable[[str], tuple[str, frozenset[str]]]
+) -> None:
+    """Each task's environment, which `declared_by(task)` names with its capabilities (`confsm.env.declared`),
+    offers what the task's options (`TaskConfig.needed_capabilities`) and evaluators
+    (`confsm.metrics.check_evaluators`) need; else a ConfigError naming the experiment file, the option and
+    the capability the environment lacks."""
+    from confsm.metrics import check_evaluators
+
+    for name, task in exp.tasks.items():
+        for field, (value, capability) in task.needed_capabilities().items():
+            what, capabilities = declared_by(name)
+            if capability not in capabilities:
+                raise ConfigError(
+                    str(exp_path),
+                    f"tasks.{name}.{field}",
+                    f"an environment declaring {capability!r} ({CAPABILITIES[capability]}): environment "
+                    f"{exp.environment} gives task {name} a {what}, which declares {sorted(capabilities)}",
+                    value,
+                )
+    check_evaluators(exp, declared_by, str(exp_path))
 
 
 def resolve_robot(exp: ExperimentConfig, exp_path: Path, robot_over: list[str], embedded: bool) -> RobotConfig | None:
     """The robot config a run uses, every override applied (the experiment's, then `--set robot.*`), its
-    tasks checked against it (`check_tasks`); None for the planar arm."""
-    if exp.environment == "planar":
+    tasks checked against it (`check_tasks`); None where the environment names no robot (the planar arm, an
+    environment factory without `robot:`)."""
+    if exp.environment == "planar" or exp.robot is None:
         return None
     overrides = [*exp.robot_overrides, *robot_over]
     robot = load_robot(exp_path.parent / exp.robot, overrides)
@@ -215,7 +306,9 @@ def load_environment_factory(name: str, exp_path: Path | str = "") -> Any:
     `package.module:Class`; a name that does not load is a ConfigError naming the file and the field."""
     spec = BUILTIN_ENVIRONMENTS.get(name) or environment_entry_points().get(name) or name
     expected = "an environment factory: " + (
-        f"{name!r} is {spec!r}, which did not import" if spec != name else "an importable 'package.module:Class'"
+        f"{name!r} is {spec!r}, which did not import"
+        if spec != name
+        else "a 'package.module:Class' importable from sys.path (PYTHONPATH)"
     )
     try:
         factory = load_object(spec)
@@ -228,7 +321,11 @@ def load_environment_factory(name: str, exp_path: Path | str = "") -> Any:
 
 
 def open_robot(
-    robot: RobotConfig, exp: ExperimentConfig, embedded: bool, stack: contextlib.ExitStack
+    robot: RobotConfig,
+    exp: ExperimentConfig,
+    embedded: bool,
+    stack: contextlib.ExitStack,
+    world_state: bytes | None = None,
 ) -> tuple[dict[str, Environment], Clock]:
     """Connect to the robot (starting its side first when embedded): one environment per task and the
     robot's clock, which schedules the task threads; everything closes with `stack`.
@@ -238,6 +335,7 @@ def open_robot(
     mode); a simulator and a real robot (`drivers.real:RealRobot`, or cards and cameras already up) alike.
     """
     from confsm.hal_env import HalRobot
+    from confsm.resume import SimWorld
     from drivers.robot_client import ClientTimeouts, RobotClient
 
     # Embedded, both sides share one in-process session that opens no socket (so parallel runs never collide).
@@ -261,6 +359,9 @@ def open_robot(
     stack.callback(watch.close)  # unwound before the embedded robot side stops: its end is not a loss
     timeouts = ClientTimeouts()
     watch.find(None if exp.on_robot_lost == "wait" else timeouts.connect)
+    world = SimWorld(session, robot.name)
+    if world_state is not None:
+        world.load(world_state)  # armed before the clock attaches: the world starts this learner from it
     client = RobotClient(robot, session=session, timeouts=timeouts)
     stack.callback(client.close)
     client.connect()
@@ -268,12 +369,13 @@ def open_robot(
     client.configure(parts)
     client.activate(parts)
     hal = HalRobot(client)
-    return RobotEnvironments({name: hal.environment(exp, name) for name in exp.tasks}, watch), client.clock
+    return RobotEnvironments({name: hal.environment(exp, name) for name in exp.tasks}, watch, world), client.clock
 
 
 class RobotEnvironments(dict):
-    """{task: Environment} on one robot, with the `RobotWatch` on its side (`watch`)."""
+    """{task: Environment} on one robot, with the `RobotWatch` on its side (`watch`) and its world (`world`,
+    a `confsm.resume.SimWorld`: the state saved with each checkpoint)."""
 
-    def __init__(self, envs: dict[str, Environment], watch: RobotWatch):
+    def __init__(self, envs: dict[str, Environment], watch: RobotWatch, world: Any):
         super().__init__(envs)
-        self.watch = watch
+        self.watch, self.world = watch, world

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from confsm.env import POSTURE
 from drivers import config as _config
 
 
@@ -192,10 +193,12 @@ class EvaluationConfig:
     """Held-out evaluation of one task (all values our choice; the paper has no held-out metric).
 
     `heldout`: the held-out file, relative to the experiment file; None: `heldout/<robot>_<task>.npz`
-    (`planar_<task>` on the planar arm). Building: `babbling_steps` U-space steps with `seed` (None:
-    3000, or 400 for a settled task, each of whose steps costs up to 2 `settle_steps` more motions),
+    (`planar_<task>` on the planar arm, `<factory>_<task>` for an environment factory's). Building:
+    `babbling_steps` U-space steps with `seed` (None: 3000, or 400 for a settled task, each of whose
+    steps costs up to 2 `settle_steps` more motions),
     `targets` reaching trials whose start lies `horizon` babbling steps before the target,
-    `prediction_samples` transitions. Evaluating: `steps` closed-loop commands per trial, success
+    `prediction_samples` transitions. Evaluating: the set's first `targets` trials (a set with fewer is
+    refused; `confsm.heldout.load_heldouts`), `steps` closed-loop commands per trial, success
     within `tolerance` (None: 5 px for a marker state, 2 deg for joint angles), reaching every
     `every` epochs (and at the last one; each trial step costs robot time), `settle_steps` steps of
     the settling task after each command of a settled task. The defaults cost 16 x (1 + 4) = 80
@@ -224,6 +227,16 @@ class EvaluationConfig:
     # state space (farthest-point order), each kept only if a scripted servo reaches it from rest within
     # `tolerance` in `steps - 1` commands. `babbling`: each trial starts `horizon` babbling steps before its target.
     start: Literal["babbling", "rest"] = "babbling"
+    # The evaluators of this task, named as environments are (`confsm.metrics.make_evaluators`): a built-in
+    # (`heldout`, `workspace`: `BUILTIN_EVALUATORS`) or a `package.module:Class` subclassing
+    # `confsm.metrics.Evaluator`; one name or a list. None: `heldout`, and `workspace` with workspace_targets.
+    kind: str | list[str] | None = None
+
+    def kinds(self) -> list[str]:
+        """The names of this task's evaluators, in the order their metrics are merged."""
+        if self.kind is None:
+            return ["heldout", *(["workspace"] if self.workspace_targets > 0 else [])]
+        return [self.kind] if isinstance(self.kind, str) else list(self.kind)
 
     def validate(self) -> None:
         if min(self.babbling_steps or 1, self.targets, self.horizon, self.prediction_samples, self.steps) < 1:
@@ -232,6 +245,11 @@ class EvaluationConfig:
             raise ValueError("every >= 1 and settle_steps >= 1")
         if self.tolerance is not None and self.tolerance <= 0:
             raise ValueError("a positive tolerance")
+        for name in self.kinds():
+            if name not in BUILTIN_EVALUATORS and not is_object_name(name):
+                raise _config.ConfigError("", "kind", f"{sorted(BUILTIN_EVALUATORS)} or 'package.module:Class'", name)
+        if "workspace" in self.kinds() and self.workspace_targets < 1:
+            raise _config.ConfigError("", "workspace_targets", ">= 1 for kind: workspace", self.workspace_targets)
 
 
 @dataclass
@@ -275,6 +293,20 @@ class TaskConfig:
     @property
     def motor_dim(self) -> int:
         return len(self.joints)
+
+    def needed_capabilities(self) -> dict[str, tuple[Any, str]]:
+        """{field: (its value, the environment capability it needs)} for the options of this task that
+        need more of an environment than the protocol's methods (`confsm.env`)."""
+        ex, out = self.exploration, {}
+        if self.network.context == "posture":
+            out["network.context"] = (self.network.context, POSTURE)
+        if ex.mode in ("motor_babbling", "goal_babbling"):
+            out["exploration.mode"] = (ex.mode, POSTURE)  # postures to remember and to move to
+        if ex.memory_start:
+            out["exploration.memory_start"] = (ex.memory_start, POSTURE)
+        if ex.episode_steps > 0:
+            out["exploration.episode_steps"] = (ex.episode_steps, POSTURE)  # the way home is from the posture
+        return out
 
     def validate(self) -> None:
         n = self.state_dim
@@ -363,7 +395,18 @@ BUILTIN_ENVIRONMENTS: dict[str, str | None] = {
 }
 ROBOT_ENVIRONMENTS = frozenset({"robot", "direct"})  # the environments that need `robot:`
 ENVIRONMENT_GROUP = "confsm.environments"  # entry points: name = "package.module:Class"
+# Evaluators built in, by name (`EvaluationConfig.kind`), loaded by name as the environments are.
+BUILTIN_EVALUATORS: dict[str, str] = {
+    "heldout": "confsm.metrics:HeldOutEvaluator",
+    "workspace": "confsm.metrics:WorkspaceEvaluator",
+}
 _DOTTED = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*$")
+
+
+def is_object_name(name: str) -> bool:
+    """Whether `name` has the form `package.module:attr` (whether it imports is the composition root's)."""
+    module, sep, attr = name.partition(":")
+    return bool(sep and _DOTTED.match(module) and _DOTTED.match(attr))
 
 
 def environment_entry_points() -> dict[str, str]:
@@ -374,12 +417,9 @@ def environment_entry_points() -> dict[str, str]:
 def check_environment_name(name: str) -> None:
     """A built-in name, an entry point of `confsm.environments`, or `package.module:Class` (form only: the
     composition root imports it)."""
-    if name in BUILTIN_ENVIRONMENTS:
+    if name in BUILTIN_ENVIRONMENTS or is_object_name(name):
         return
-    module, sep, attr = name.partition(":")
-    if sep and _DOTTED.match(module) and _DOTTED.match(attr):
-        return
-    if not sep and name in environment_entry_points():
+    if ":" not in name and name in environment_entry_points():
         return
     known = sorted({*BUILTIN_ENVIRONMENTS, *environment_entry_points()})
     raise ValueError(f"environment: one of {known} or 'package.module:Class' (got {name!r})")

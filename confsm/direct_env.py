@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from confsm.env import Transition
+from confsm.env import Environment, Transition
 from confsm.hal_env import Fixation, past_limits
 from confsm.vision import Detection, MarkerConfig, detect_marker
 from drivers.config import from_dict
@@ -163,8 +163,9 @@ class FixatedState:
         return self.joints.read()
 
 
-class DirectEnvironment:
-    """One task's motor group and state on the direct robot (implements `confsm.env.Environment`)."""
+class DirectEnvironment(Environment):
+    """One task's motor group and state on the direct robot (implements `confsm.env.Environment`; no
+    capabilities, as the HAL's)."""
 
     def __init__(self, task: Any, interval: float, robot: Any, state: Any, threads: DirectThreads):
         self.task, self.interval, self.robot, self.state, self.threads = task, interval, robot, state, threads

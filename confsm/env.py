@@ -1,7 +1,15 @@
 """The environment protocol: all the learner core knows about a robot.
 
 One environment serves one task (a motor group and its state). The HAL-backed robot
-(`confsm/hal_env.py`) and the numpy planar arm (`confsm/planar.py`) implement it.
+(`confsm/hal_env.py`), the direct simulator (`confsm/direct_env.py`) and the numpy planar arm
+(`confsm/planar.py`) implement it; so can a user's own arm (docs/adding-an-environment.md).
+
+What an environment offers beyond the protocol's methods it declares in `capabilities` (checked at
+start against the options and evaluators a run uses, `confsm.compose.check_environments`):
+- `POSTURE`: its transitions carry the joint positions `q` and `q_next`, which the posture-conditioned
+  models, `memory_start`, `episode_steps` and the nearest-neighbour baselines read;
+- `WORKSPACE`: it implements `WorkspaceEnvironment` (`workspace_targets`, `project`, `home`), which the
+  workspace evaluator (`confsm.metrics.WorkspaceEvaluator`) needs.
 """
 
 from __future__ import annotations
@@ -25,7 +33,9 @@ class Transition:
     but not learned from. `u_commanded` is the displacement asked for (degrees, motor order),
     `u_executed` the measured displacement (the card stops a target beyond a limit at the limit);
     `clipped` says whether any joint's target lay beyond a limit. `time` is the robot time (seconds)
-    the command was sent.
+    the command was sent. `q` and `q_next` are the joint positions (degrees, motor order) before and
+    after the motion, given by an environment with the `POSTURE` capability (else None).
+    `unconfirmed` is why the robot did not confirm the motion (the step is then stored invalid), or None.
     """
 
     s: np.ndarray | None
@@ -34,6 +44,9 @@ class Transition:
     u_executed: np.ndarray
     clipped: bool
     time: float
+    q: np.ndarray | None = None
+    q_next: np.ndarray | None = None
+    unconfirmed: str | None = None
 
     @property
     def valid(self) -> bool:
@@ -44,12 +57,25 @@ class Transition:
         return self.s_next - self.s if self.valid else None
 
 
+POSTURE = "posture"
+WORKSPACE = "workspace"
+CAPABILITIES = {  # what each capability means, for the messages that name one an environment lacks
+    POSTURE: "transitions that carry the joint positions q and q_next",
+    WORKSPACE: "a WorkspaceEnvironment: workspace_targets(n, seed), project(q), home",
+}
+
+
 @runtime_checkable
 class Environment(Protocol):
-    """A robot as the learner sees it; the environment paces itself in robot time."""
+    """A robot as the learner sees it; the environment paces itself in robot time.
+
+    Subclass it to inherit the default `capabilities` (none) or declare your own (a class attribute,
+    or a property where they depend on the configuration).
+    """
 
     state_dim: int
     motor_dim: int
+    capabilities: frozenset[str] = frozenset()
 
     def observe(self) -> np.ndarray | None:
         """The current state, or None when it cannot be seen."""
@@ -66,6 +92,28 @@ class Environment(Protocol):
 
     def close(self) -> None:
         """Release the environment's resources."""
+
+
+def declared(env: Environment | type[Environment]) -> tuple[str, frozenset[str]]:
+    """What the start checks read of an environment (or of its class, where its capabilities are the class's):
+    its class name and the capabilities it declares."""
+    cls = env if isinstance(env, type) else type(env)
+    return cls.__name__, frozenset(env.capabilities)
+
+
+@runtime_checkable
+class WorkspaceEnvironment(Environment, Protocol):
+    """An environment with the `WORKSPACE` capability: goals over its whole reachable workspace."""
+
+    def workspace_targets(self, n: int, seed: int) -> np.ndarray:
+        """`n` states (rows) uniform over the reachable workspace, the same for the same `seed`."""
+
+    def project(self, q: np.ndarray) -> np.ndarray:
+        """The noise-free state at joint angles `q` (degrees): what a reaching error is measured on."""
+
+    @property
+    def home(self) -> np.ndarray:
+        """The rest posture (degrees, motor order) each workspace reaching trial starts from."""
 
 
 class TaskThreads(Protocol):

@@ -13,7 +13,9 @@ Those threads are `confsm/task_loop.py`'s.
 The run folder (`out_dir`, written through `confsm/run_writer.py`):
 - `config.yaml`: the config used;
 - `samples.sqlite`: every step, committed as it is taken (`confsm/store.py`);
-- `checkpoints/epoch_NNN.pt`: weights, confidences, RNG states and the run's history, per epoch;
+- `checkpoints/epoch_NNN.pt`: per epoch, each task's weights, confidences, give-up counts, goal pursued and RNG
+  states (exploration, minibatches), torch's RNG state, the tasks' home poses and the run's history;
+- `checkpoints/epoch_NNN.world`: beside it, the robot side's world state then (`World`: a simulator's);
 - `metrics.jsonl`: one JSON object per epoch: `epoch`, `wall_time` (s, cumulative over sessions),
   `explore_s`, `learn_s`, `eval_s`, and `tasks: {name: {...}}` for the tasks of the epoch's stage:
   `task_epoch` (the task's own epoch, 0..E), the counts, confidences, coverages and losses of
@@ -23,10 +25,18 @@ The run folder (`out_dir`, written through `confsm/run_writer.py`):
   (`<task>.control`, `<task>.prediction`: epochs x grid; `<task>.epochs`, its own epochs);
 - the figures (`confsm/figures.py`).
 
-Resume (`resume=True`, `confsm/resume.py`): the last checkpoint is loaded, the samples stored after it are replayed
-(their confidence updates are re-applied from the stored errors, so C is as it was) and the
-interrupted epoch goes on from the number of steps already stored. The exploration RNG continues
-from the checkpoint, so a resumed run is not step-for-step identical to an uninterrupted one.
+Resume (`resume=True`, `confsm/resume.py`): the last checkpoint is loaded and the samples up to it added
+for learning. Which promise holds depends on the robot side:
+- a simulator in lockstep (or `auto`: lockstep while a learner is attached), its world loaded back to its
+  state at the checkpoint before the environments connected (`world.loaded`): the same run. The
+  interrupted epoch runs again from its start, each step already stored taken again and checked against
+  the store (a difference is a RunFolderError naming the task and step), nothing stored twice: samples
+  and metrics are those of the uninterrupted run, the robot instance of the steps taken after the
+  resume aside;
+- a real robot or a free-running world (no world state, or none loaded): nothing lost, nothing
+  duplicated. The steps stored after the checkpoint are replayed (their confidence updates re-applied
+  from the stored errors, so C is as it was) and the epoch goes on from the number of steps already
+  stored, the robot from where it is and the RNGs from the checkpoint: not step for step the same run.
 """
 
 from __future__ import annotations
@@ -45,9 +55,11 @@ from confsm.config import ExperimentConfig
 from confsm.env import Environment, FreeThreads, TaskThreads
 from confsm.learner import TaskLearner
 from confsm.progress import Progress
-from confsm.resume import restore
+from confsm.resume import World, restore
 from confsm.robot_watch import RobotWatch
+from confsm.run_folder import RunFolderError, world_file
 from confsm.run_writer import RunFolder
+from confsm.store import StepRecord
 from confsm.task_loop import TaskLoop
 
 Evaluator = Callable[[TaskLearner, Environment, int], Mapping[str, Any]]
@@ -82,6 +94,7 @@ class _Run:
         evaluators: Iterable[Evaluator],
         threads: TaskThreads,
         robot: RobotWatch | None = None,
+        world: World | None = None,
     ):
         missing = set(cfg.tasks) - set(envs)
         if missing:
@@ -93,7 +106,7 @@ class _Run:
                     f"task {name}: environment has state {env.state_dim}-D and motor {env.motor_dim}-D, "
                     f"the config {t.state_dim}-D and {t.motor_dim}-D"
                 )
-        self.cfg, self.envs, self.robot = cfg, envs, robot
+        self.cfg, self.envs, self.robot, self.world = cfg, envs, robot, world
         self.folder = RunFolder(out_dir)
         self.out = self.folder.out
         self.progress = Progress(progress)
@@ -108,21 +121,32 @@ class _Run:
         }
         self.tasks = TaskLoop(cfg, self.learners, envs, threads, self.progress, robot)
 
-    def open(self, resume: bool) -> tuple[int, dict[str, int]]:
-        """Returns the first epoch to run and, per task, the steps of it already stored."""
+    def open(self, resume: bool) -> tuple[int, dict[str, int], dict[str, list[StepRecord]]]:
+        """Returns the first epoch to run and, per task, the steps of it already stored: replayed (their
+        number), or to be taken again (the steps: the world is as it was at the checkpoint)."""
         done_epoch = self.folder.open(self.cfg, resume)
         if done_epoch is None:
-            return 0, {n: 0 for n in self.learners}
+            return 0, {n: 0 for n in self.learners}, {}
         state, store = self.folder.state, self.folder.store
         torch.set_rng_state(state["torch_rng"])
         self.metrics = list(state["history"]["metrics"])
         self.snapshots = {n: {k: list(v) for k, v in snap.items()} for n, snap in state["history"]["snapshots"].items()}
-        started = restore(self.learners, store, state, done_epoch, store.path)
+        if "home" in state:  # not in a checkpoint written before the home poses were kept: the pose found now
+            self.tasks.home = {n: q.numpy() for n, q in state["home"].items()}
+        why = self.not_the_same_world(done_epoch)
+        after = restore(self.learners, store, state, done_epoch, store.path, replay=why is not None)
         self.folder.write_config()
         self.folder.write_metrics(self.metrics)
+        counts = {n: len(steps) for n, steps in after.items()}
+        how = "taken again" if why is None else "replayed"
         self.progress.line(
             f"resumed {self.out} after epoch {done_epoch}: "
-            + ", ".join(f"{n} {k} steps of epoch {done_epoch + 1} replayed" for n, k in started.items())
+            + ", ".join(f"{n} {k} steps of epoch {done_epoch + 1} {how}" for n, k in counts.items())
+            + (
+                "; the world as it was then: the same run"
+                if why is None
+                else f"; {why}: nothing lost, nothing duplicated, not step for step the same run"
+            )
         )
         stored = store.robots()
         if self.robot is not None and stored and stored[-1] != self.robot.instance:
@@ -130,7 +154,20 @@ class _Run:
                 f"resumed onto a new instance of robot {self.robot.robot}: {self.robot.instance} "
                 f"(the stored samples came from {', '.join(str(r) for r in stored)})"
             )
-        return done_epoch + 1, started
+        if why is None:
+            return done_epoch + 1, {n: 0 for n in counts}, after
+        return done_epoch + 1, counts, {}
+
+    def not_the_same_world(self, done_epoch: int) -> str | None:
+        """Why the world is not as it was at the checkpoint of `done_epoch` (None: it is)."""
+        saved = self.folder.state.get("world_digest")
+        if saved is None:
+            return "no world state came with the checkpoint"
+        if self.world is None or self.world.loaded is None:
+            return "the checkpoint's world state was not loaded into the world"
+        if not self.folder.saved_with(self.world.loaded):
+            raise RunFolderError(f"{world_file(self.out, done_epoch)}: not the world state of its checkpoint (digest)")
+        return None
 
     def evaluate(self, epoch: int) -> dict[str, dict]:
         """The evaluators' results for the tasks of this epoch's stage, called with each task's own epoch."""
@@ -178,8 +215,11 @@ class _Run:
             {
                 "tasks": {n: lr.state_dict() for n, lr in self.learners.items()},
                 "torch_rng": torch.get_rng_state(),
+                "home": {n: torch.from_numpy(q.copy()) for n, q in self.tasks.home.items()},
                 "history": {"metrics": self.metrics, "snapshots": self.snapshots},
             },
+            # every task thread is idle: a lockstep world stands at the stop the next epoch starts from
+            None if self.world is None else self.world.fetch(),
         )
         self.folder.write_metrics(self.metrics)
         self.folder.write_confidence(self.snapshots)
@@ -210,6 +250,7 @@ def run_experiment(
     evaluators: Iterable[Evaluator] = (),
     threads: TaskThreads | None = None,
     robot: RobotWatch | None = None,
+    world: World | None = None,
 ) -> list[dict]:
     """Run (or resume) the experiment; returns the per-epoch metrics (as in metrics.jsonl).
 
@@ -222,14 +263,16 @@ def run_experiment(
     them one at a time; default: no coordination). While Phi and Psi train off line, a lockstep world
     stands still by itself (the learner is busy); a real robot simply holds its pose. `robot` watches
     the robot side: each stored step names its instance, and once it is gone the run raises RobotLost.
+    `world` is the robot side's world state (`confsm.resume.World`), saved with each checkpoint; a resume
+    whose world was loaded with the last checkpoint's before the environments connected is the same run.
     """
     from confsm.figures import write_run_figures  # matplotlib only when a run is written
 
-    run = _Run(cfg, envs, out_dir, progress, evaluators, threads or FreeThreads(), robot)
+    run = _Run(cfg, envs, out_dir, progress, evaluators, threads or FreeThreads(), robot, world)
     torch_threads = torch.get_num_threads()
     torch.set_num_threads(1)  # small matrices: threading costs more than it gives
     try:
-        first, started = run.open(resume)
+        first, started, again = run.open(resume)
         # What is alive once the run is set up (modules, torch, the robot's drivers) lives as long as the run:
         # frozen, the collector's full passes skip it (0.8 s of GC in the 28 s main job, 0.1 s frozen).
         gc.freeze()
@@ -238,8 +281,8 @@ def run_experiment(
                 for learner in run.learners.values():
                     learner.start_epoch()
             t0 = time.perf_counter()
-            run.tasks.explore(epoch, started, run.folder.store)
-            started = {n: 0 for n in started}
+            run.tasks.explore(epoch, started, run.folder.store, again)
+            started, again = {n: 0 for n in started}, {}
             t1 = time.perf_counter()
             learn_s = {}
             for name in run.tasks.learning(epoch):

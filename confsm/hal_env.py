@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from confsm.config import ExperimentConfig, TaskConfig
-from confsm.env import Transition
+from confsm.env import Environment, Transition
 from confsm.state_space import Distance, state_distance
 from confsm.vision import MarkerConfig, detect_marker
 from drivers.camera import CameraSubscriber, frames_after
@@ -119,8 +119,9 @@ class FixatedState:
         return self.joints.read_after(t)
 
 
-class HalEnvironment:
-    """One task's motor group and state on the robot (implements `confsm.env.Environment`)."""
+class HalEnvironment(Environment):
+    """One task's motor group and state on the robot (implements `confsm.env.Environment`; no capabilities:
+    its transitions carry no posture)."""
 
     def __init__(
         self,
@@ -185,14 +186,11 @@ class HalEnvironment:
             u_executed = target - q  # the step is invalid anyway; what was asked for, not a measure
         if t_done is None:
             self._last = None
-            tr = Transition(s=s, s_next=None, u_commanded=u, u_executed=u_executed, clipped=clipped, time=t0)
-            tr.unconfirmed = self.last_error.reason
-            return tr
+            why = self.last_error.reason
+            return Transition(s, None, u, u_executed, clipped, t0, unconfirmed=why)
         s_next = self.state.read_after(t_done)
         self._last = s_next
-        tr = Transition(s=s, s_next=s_next, u_commanded=u, u_executed=u_executed, clipped=clipped, time=t0)
-        tr.unconfirmed = None
-        return tr
+        return Transition(s=s, s_next=s_next, u_commanded=u, u_executed=u_executed, clipped=clipped, time=t0)
 
     def move_to(self, q: np.ndarray) -> None:
         self._move(np.asarray(q, dtype=float))

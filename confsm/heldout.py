@@ -17,12 +17,18 @@ A task whose state is joint angles moved by another task with a fixed goal (iCub
 gaze, moved by fixation) is "settled" by it: while its held-out set is built (nothing is learned
 yet), a scripted `BroydenServo` of the settling task runs toward its goal after every command
 before the state is read. `confsm/metrics.py` measures the learned models on these sets.
+
+A robot's set records what it was built on (`meta["built_on"]`: the robot's name and its simulator
+model, None on a real robot); a set is only used on that body (`foreign_heldout`: a simulator's set
+on the same simulator model, a real robot's on the same real robot; a set from before this record
+was taken on a simulator). An evaluation uses the first `evaluation.targets` trials of its set.
 """
 
 from __future__ import annotations
 
 import io
 import json
+import re
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,10 +39,12 @@ import numpy as np
 from confsm.confidence import ConfidenceMap
 from confsm.config import ROBOT_ENVIRONMENTS
 from confsm.state_space import command_box, state_distance, tolerance, u_space_command
+from drivers.config import ConfigError
 
 if TYPE_CHECKING:
     from confsm.config import ExperimentConfig, TaskConfig
     from confsm.env import Environment
+    from drivers.robot import RobotConfig
 
 
 # --- the held-out set -----------------------------------------------------------------------
@@ -93,17 +101,43 @@ class HeldOut:
 
 
 def heldout_path(cfg: ExperimentConfig, experiment_path: str | Path, task: str) -> Path:
-    """Where the held-out set of `task` lives: `evaluation.heldout`, or `heldout/<robot>_<task>.npz`."""
+    """Where the held-out set of `task` lives: `evaluation.heldout`, or `heldout/<body>_<task>.npz`, the body
+    being the robot config's file name, `planar`, or an environment factory's name (`pkg.mod:make`:
+    `pkg.mod_make`)."""
     base = Path(experiment_path).resolve().parent
     given = cfg.tasks[task].evaluation.heldout
     if given:
         return base / given
-    robot = Path(cfg.robot).stem if cfg.environment in ROBOT_ENVIRONMENTS and cfg.robot else "planar"
-    return base / "heldout" / f"{robot}_{task}.npz"
+    if cfg.environment in ROBOT_ENVIRONMENTS and cfg.robot:
+        body = Path(cfg.robot).stem
+    else:
+        body = re.sub(r"[^\w.-]", "_", cfg.environment)
+    return base / "heldout" / f"{body}_{task}.npz"
+
+
+def built_on(robot: RobotConfig) -> dict[str, str | None]:
+    """What a robot's held-out set records it was built on: the robot's name and simulator model (None: real)."""
+    return {"robot": robot.name, "simulator": robot.sim.get("model") if robot.sim else None}
+
+
+def foreign_heldout(ho: HeldOut, robot: RobotConfig) -> str | None:
+    """Why `ho` is not a set of `robot` (None: it is): a simulator's set on another simulator model or on a
+    real robot, or a real robot's on another robot."""
+    now, was = built_on(robot), ho.meta.get("built_on")
+    if was is None:  # a set from before the record: every one was taken on a simulator
+        return None if now["simulator"] is not None else f"built on a simulator, not on {_body(now)}"
+    if was == now or (now["simulator"] is not None and was["simulator"] == now["simulator"]):
+        return None
+    return f"built on {_body(was)}, not on {_body(now)}"
+
+
+def _body(b: dict[str, str | None]) -> str:
+    return f"real robot {b['robot']}" if b["simulator"] is None else f"simulator {b['simulator']}"
 
 
 def load_heldouts(cfg: ExperimentConfig, experiment_path: str | Path) -> dict[str, HeldOut]:
-    """Every task's held-out set; a missing file is an error that says how to build it."""
+    """Every task's held-out set, its first `evaluation.targets` trials; a missing file is an error that says
+    how to build it, a set of other dimensions or with fewer trials a ConfigError naming the field."""
     out = {}
     for name, task in cfg.tasks.items():
         path = heldout_path(cfg, experiment_path, name)
@@ -111,11 +145,23 @@ def load_heldouts(cfg: ExperimentConfig, experiment_path: str | Path) -> dict[st
             raise FileNotFoundError(f"{path}: no held-out set for task {name}; build it with `confsm heldout`")
         ho = HeldOut.load(path)
         if ho.states.shape[1] != task.state_dim or ho.start_q.shape[1] != task.motor_dim:
-            raise ValueError(
-                f"{path}: held-out states {ho.states.shape[1]}-D and poses {ho.start_q.shape[1]}-D, "
-                f"task {name} has {task.state_dim}-D and {task.motor_dim}-D"
+            raise ConfigError(
+                str(experiment_path),
+                f"tasks.{name}.evaluation.heldout",
+                f"a set of {task.state_dim}-D states and {task.motor_dim}-D poses (the task's); {path} has "
+                f"{ho.states.shape[1]}-D and {ho.start_q.shape[1]}-D",
+                str(path),
             )
-        out[name] = ho
+        n, held = task.evaluation.targets, len(ho.targets)
+        if n > held:
+            raise ConfigError(
+                str(experiment_path),
+                f"tasks.{name}.evaluation.targets",
+                f"at most {held}, the reaching trials of {path} (`confsm heldout` builds a set with more)",
+                n,
+            )
+        # The trials are in farthest-point order: any prefix is itself spread out.
+        out[name] = ho.trials(np.arange(n)) if n < held else ho
     return out
 
 
@@ -136,12 +182,19 @@ def write_heldouts(
     tasks: Sequence[str] | None = None,
 ) -> list[Path]:
     """`confsm heldout EXPERIMENT.yaml`: build the held-out sets of `tasks` (default: all) on `envs` and
-    save each beside the experiment file as soon as it is built. The babbling takes its seeds from
+    save each beside the experiment file as soon as it is built; a robot's sets record the robot
+    (`built_on`: its config with the experiment's `robot_overrides`). The babbling takes its seeds from
     `evaluation.seed`, not from the experiment's seed; on the planar arm (noise-free by default) the
     environments' own seed does not matter."""
     paths = []
+    body = {}
+    if cfg.environment in ROBOT_ENVIRONMENTS:
+        from drivers.robot import load_robot
+
+        body = {"built_on": built_on(load_robot(Path(experiment_path).parent / cfg.robot, cfg.robot_overrides))}
 
     def save(name: str, ho: HeldOut) -> None:
+        ho.meta.update(body)
         paths.extend(save_heldouts(cfg, experiment_path, {name: ho}))
 
     build_heldouts(cfg, envs, progress, tasks, on_built=save)

@@ -9,12 +9,12 @@ command was issued from (`s[t]`, before the step): it is the cell whose C decide
 S-space, and what the step says is how well the models work from there.
 
 Beyond the paper (issue #16), each a config option off by default: `network.context: posture`
-conditions Phi and Psi on the joint positions (`ContextModels`, fed from the environment's
-`PostureTransition`s); `confidence.control_error: outcome` scores control by the forward model's
-verdict on Psi's command; `exploration.mode: motor_babbling | goal_babbling` hands the task to the
-nearest-neighbour baselines of `confsm/baselines.py`. A run of either kind needs the postures, which
-the sample store does not keep: such a run is not resumable (`learn` raises after a resume).
-"""
+conditions Phi and Psi on the joint positions (`ContextModels`, fed from the transitions' `q` and
+`q_next`, which an environment with the `POSTURE` capability gives); `confidence.control_error: outcome`
+scores control by the forward model's verdict on Psi's command; `exploration.mode: motor_babbling |
+goal_babbling` hands the task to the nearest-neighbour baselines of `confsm/baselines.py`. A run of
+either kind needs the postures, which the sample store does not keep: such a run is not resumable
+(`learn` raises after a resume)."""
 
 from __future__ import annotations
 
@@ -194,7 +194,7 @@ class TaskLearner:
         self._u: list[np.ndarray] = []
         self._ds: list[np.ndarray] = []
         self._q: list[np.ndarray] = []  # the posture of each sample (context models)
-        self.q_now: np.ndarray | None = None  # the posture after the last step (PostureTransition)
+        self.q_now: np.ndarray | None = None  # the posture after the last step (`Transition.q_next`)
         self._pending: tuple | None = None  # (q, q_next) of the step make_record saw last
         self._episode_left, self._episode_goal, self._returning = 0, None, False  # exploration.episode_steps
         self.memory = NearestNeighbourModel(cfg.motor_dim, cfg.state_dim) if cfg.exploration.memory_start else None
@@ -285,7 +285,7 @@ class TaskLearner:
         ds = tr.ds
         if tr.s is not None:
             cell = self.control.index(self.control.cell(tr.s))
-        q, q_next = getattr(tr, "q", None), getattr(tr, "q_next", None)
+        q, q_next = tr.q, tr.q_next
         self._pending = (q, q_next)
         if q_next is not None:
             self.q_now = np.asarray(q_next, float)
@@ -428,8 +428,13 @@ class TaskLearner:
 
     # --- checkpoints -------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        """Weights, confidences, give-up counts and RNG states: plain values for `weights_only` loading."""
+        """Weights, confidences, give-up counts, the goal pursued and RNG states: plain values for `weights_only`
+        loading, all a continuation needs to go on as the run would have (with the world as it was)."""
         ex = self.explorer
+        pursuit = None
+        if ex.pursuit is not None:
+            goal, cell, left = ex.pursuit
+            pursuit = [goal.tolist(), None if cell is None else self.control.index(cell), left]
         return {
             "models": {}
             if self.models.bank is None
@@ -441,6 +446,8 @@ class TaskLearner:
             "prediction_global": self.prediction_global.value,
             "clipped_tries": [[self.control.index(c), n] for c, n in ex.clipped_tries.items()],
             "given_up": sorted(self.control.index(c) for c in ex.given_up),
+            "pursuit": pursuit,
+            "last_eta": self.last_eta,
             "explore_rng": self.explore_rng.bit_generator.state,
             "train_rng": self.train_rng.bit_generator.state,
             "total_steps": self.total_steps,
@@ -459,6 +466,12 @@ class TaskLearner:
         ex = self.explorer
         ex.clipped_tries = {self.control.unravel(i): int(n) for i, n in d["clipped_tries"]}
         ex.given_up = {self.control.unravel(i) for i in d["given_up"]}
+        pursuit = d.get("pursuit")  # absent from checkpoints written before it was kept
+        ex.pursuit = None
+        if pursuit is not None:
+            goal, cell, left = pursuit
+            ex.pursuit = (np.asarray(goal, float), None if cell is None else self.control.unravel(cell), int(left))
+        self.last_eta = d.get("last_eta")
         self.explore_rng.bit_generator.state = d["explore_rng"]
         self.train_rng.bit_generator.state = d["train_rng"]
         self.total_steps = 0  # recounted by add_sample/apply while the store is read back

@@ -12,12 +12,18 @@ Each epoch `HeldOutEvaluator` (made by `make_evaluators`) measures, per task:
 A task whose state is joint angles moved by another task with a fixed goal (iCub reaching: the
 gaze, moved by fixation) is "settled" by it: after every command, the settling task runs
 `settle_steps` closed-loop steps of its learned Psi toward its goal before the state is read.
+
+Evaluators are named per task in `evaluation.kind`, as environments are: a built-in (`heldout`:
+`HeldOutEvaluator`, `workspace`: `WorkspaceEvaluator`) or a `package.module:Class` subclassing
+`Evaluator`. What an evaluator needs of the environment it declares in `requires` (capabilities,
+`confsm.env`); one an environment cannot serve is refused at start (`check_evaluators`).
 """
 
 from __future__ import annotations
 
 import io
 import time
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,14 +32,18 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from confsm.confidence import ConfidenceMap
+from confsm.config import BUILTIN_EVALUATORS
+from confsm.env import CAPABILITIES, WORKSPACE, declared
 from confsm.heldout import HeldOut
 from confsm.progress import Progress
 from confsm.run_folder import eval_file, read_metrics
 from confsm.state_space import Distance, Model, command_box, s_space_command, state_distance, tolerance
+from drivers.config import ConfigError
+from drivers.robot import load_object
 
 if TYPE_CHECKING:
     from confsm.config import ExperimentConfig
-    from confsm.env import Environment
+    from confsm.env import Environment, WorkspaceEnvironment
     from confsm.learner import TaskLearner
 
 
@@ -156,7 +166,40 @@ def confidence_coverage(values: np.ndarray, reachable: np.ndarray, threshold: fl
     return float((np.asarray(values) > threshold)[reachable].mean()) if reachable.any() else 0.0
 
 
-class HeldOutEvaluator:
+class Evaluator(ABC):
+    """An evaluator `evaluation.kind` names. `run_experiment` calls it after each epoch's learning (and at
+    epoch 0) as `evaluator(learner, env, epoch) -> {metric: value}` for the tasks naming it, `epoch` being
+    the task's own; the values join the task's line of metrics.jsonl and the arm is moved back afterwards.
+    A `package.module:Class` is built as `Class(cfg, envs)` (the experiment config, {task: Environment}).
+
+    `requires`: the capabilities (`confsm.env`) the environment of each task it evaluates must declare.
+    """
+
+    requires: frozenset[str] = frozenset()
+
+    def bind(self, learners: Mapping[str, TaskLearner]) -> None:  # noqa: B027 - an optional hook
+        """Every task's learner, given once before the first epoch (nothing to keep by default)."""
+
+    @abstractmethod
+    def __call__(self, learner: TaskLearner, env: Environment, epoch: int) -> Mapping[str, Any]:
+        """The metrics of `learner`'s task at its epoch `epoch`, measured on `env`."""
+
+
+class ForTasks(Evaluator):
+    """`evaluator` for `tasks` only: the run's other tasks get no metrics from it."""
+
+    def __init__(self, evaluator: Evaluator, tasks: list[str]):
+        self.evaluator, self.tasks = evaluator, set(tasks)
+        self.requires = evaluator.requires
+
+    def bind(self, learners: Mapping[str, TaskLearner]) -> None:
+        self.evaluator.bind(learners)
+
+    def __call__(self, learner: TaskLearner, env: Environment, epoch: int) -> Mapping[str, Any]:
+        return self.evaluator(learner, env, epoch) if learner.name in self.tasks else {}
+
+
+class HeldOutEvaluator(Evaluator):
     """`run_experiment` evaluator: the held-out metrics of each task with a held-out set.
 
     `envs` are the run's environments (a trial places the other tasks' joints too); tasks are
@@ -276,35 +319,38 @@ class HeldOutEvaluator:
         atomic_write_bytes(path, buf.getvalue())
 
 
-class WorkspaceEvaluator:
-    """Beyond the paper (issue #16): reaching over the whole workspace of a planar arm observed at the hand.
+class WorkspaceEvaluator(Evaluator):
+    """Beyond the paper (issue #16): reaching over the whole workspace of an arm (the planar arm observed
+    at the hand), on environments with the `WORKSPACE` capability (`confsm.env.WorkspaceEnvironment`).
 
     For each task with `evaluation.workspace_targets` > 0: that many targets uniform over the reachable
-    workspace (`PlanarArm.workspace_targets`, seeded by `evaluation.seed`), each reached from the rest
-    posture (`planar.home`) by `TaskLearner.reach` (`workspace_steps` closed-loop S-space steps, or a
-    baseline's one-shot inverse); the error is the distance from the target to the noise-free hand point
-    reached. Measured at epoch 0 and when the task's sample count is one of `evaluation.at_samples`
+    workspace (`env.workspace_targets`, seeded by `evaluation.seed`), each reached from the rest posture
+    (`env.home`) by `TaskLearner.reach` (`workspace_steps` closed-loop S-space steps, or a baseline's
+    one-shot inverse); the error is the distance from the target to the noise-free state reached
+    (`env.project`). Measured at epoch 0 and when the task's sample count is one of `evaluation.at_samples`
     (every epoch when empty, and at the last one). Returns `workspace_reach_error` (mean),
     `workspace_reach_median` and `workspace_reach_p90`.
     """
+
+    requires = frozenset({WORKSPACE})
 
     def __init__(self, cfg: ExperimentConfig, envs: Mapping[str, Environment]):
         self.cfg, self.envs = cfg, dict(envs)
         self._targets: dict[str, np.ndarray] = {}
 
-    def targets(self, name: str, env: Environment) -> np.ndarray:
+    def targets(self, name: str, env: WorkspaceEnvironment) -> np.ndarray:
         if name not in self._targets:
             ev = self.cfg.tasks[name].evaluation
             self._targets[name] = env.workspace_targets(ev.workspace_targets, ev.seed)
         return self._targets[name]
 
-    def __call__(self, learner: TaskLearner, env: Environment, epoch: int) -> dict[str, Any]:
+    def __call__(self, learner: TaskLearner, env: WorkspaceEnvironment, epoch: int) -> dict[str, Any]:
         ev = learner.cfg.evaluation
-        if ev.workspace_targets <= 0 or not hasattr(env, "workspace_targets"):
+        if ev.workspace_targets <= 0:
             return {}
         if ev.at_samples and epoch not in (0, self.cfg.epochs) and learner.total_steps not in ev.at_samples:
             return {}
-        home = np.asarray(self.cfg.planar.home, float)
+        home = env.home
         errors = []
         for target in self.targets(learner.name, env):
             env.move_to(home)
@@ -318,18 +364,68 @@ class WorkspaceEvaluator:
         }
 
 
+def evaluator_class(name: str, source: str = "", field: str = "evaluation.kind") -> type[Evaluator]:
+    """The class `name` stands for: a built-in (`BUILTIN_EVALUATORS`) or `package.module:Class`; one that does
+    not import or is no `Evaluator` is a ConfigError naming `source` and `field`."""
+    try:
+        cls = load_object(BUILTIN_EVALUATORS.get(name, name))
+    except ConfigError as e:
+        cause = e.__cause__
+        expected = f"an evaluator: an importable 'package.module:Class' ({cause})"
+        raise ConfigError(source, field, expected, name) from cause
+    if not (isinstance(cls, type) and issubclass(cls, Evaluator)):
+        raise ConfigError(source, field, "a subclass of confsm.metrics.Evaluator", name)
+    return cls
+
+
+def check_evaluators(
+    cfg: ExperimentConfig, declared_by: Callable[[str], tuple[str, frozenset[str]]], source: str = ""
+) -> dict[str, type[Evaluator]]:
+    """{name: class} of every evaluator the tasks name, in order of first use; an evaluator whose `requires`
+    the task's environment (`declared_by(task)`: its class name and capabilities, `confsm.env.declared`) does
+    not declare is a ConfigError naming `source`, the task's `evaluation.kind` and the capability it lacks."""
+    out: dict[str, type[Evaluator]] = {}
+    for task, t in cfg.tasks.items():
+        field = f"tasks.{task}.evaluation.kind"
+        for name in t.evaluation.kinds():
+            cls = out[name] = out.get(name) or evaluator_class(name, source, field)
+            if not cls.requires:
+                continue
+            what, capabilities = declared_by(task)
+            missing = sorted(cls.requires - capabilities)
+            if missing:
+                lacks = "; ".join(f"{c!r} ({CAPABILITIES.get(c, 'declared by the environment')})" for c in missing)
+                raise ConfigError(
+                    source,
+                    field,
+                    f"an environment declaring {lacks} for evaluator {name}: task {task}'s {what} declares "
+                    f"{sorted(capabilities)}",
+                    name,
+                )
+    return out
+
+
 def make_evaluators(
     cfg: ExperimentConfig,
     heldouts: Mapping[str, HeldOut],
     envs: Mapping[str, Environment],
     out_dir: str | Path | None = None,
     progress: Callable[[str], None] | None = None,
-) -> list[HeldOutEvaluator]:
-    """The evaluators for `run_experiment(..., evaluators=...)`; empty when there is no held-out set.
-    `progress(line)` is told when each held-out reaching evaluation starts and ends."""
-    out: list = [HeldOutEvaluator(cfg, heldouts, envs, out_dir, progress)] if heldouts else []
-    if any(t.evaluation.workspace_targets > 0 for t in cfg.tasks.values()):
-        out.append(WorkspaceEvaluator(cfg, envs))  # issue #16: the redundant-arm workspace evaluation
+) -> list[Evaluator]:
+    """The evaluators for `run_experiment(..., evaluators=...)`: one per name the tasks' `evaluation.kind`
+    give (checked by `check_evaluators`), each for the tasks naming it; `heldout` for those with a held-out
+    set in `heldouts` (none without). `progress(line)` is told when each held-out reaching evaluation
+    starts and ends."""
+    out: list[Evaluator] = []
+    for name, cls in check_evaluators(cfg, lambda task: declared(envs[task])).items():
+        tasks = [task for task, t in cfg.tasks.items() if name in t.evaluation.kinds()]
+        if issubclass(cls, HeldOutEvaluator):
+            sets = {task: heldouts[task] for task in tasks if task in heldouts}
+            if sets:
+                out.append(cls(cfg, sets, envs, out_dir, progress))
+            continue
+        ev = cls(cfg, envs)
+        out.append(ev if len(tasks) == len(cfg.tasks) else ForTasks(ev, tasks))
     return out
 
 

@@ -8,25 +8,19 @@ Beyond the paper (issue #16): with `observe: hand` the state is the hand point i
 camera), the redundant-arm benchmark of the exploration literature: `redundant_arm_config` (7 joints
 limited to +-60 deg, link lengths in a geometric ratio summing to 1, observation noise), and
 `workspace_targets`, goals uniform over the reachable workspace. Its transitions carry the joint
-positions (`PostureTransition`) for the posture-conditioned models and the nearest-neighbour baselines.
+positions (`Transition.q`, `q_next`: the `POSTURE` capability) for the posture-conditioned models and the
+nearest-neighbour baselines; observed at the hand it also serves the workspace evaluation (`WORKSPACE`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from confsm.config import ExperimentConfig, PlanarConfig
-from confsm.env import Transition
+from confsm.env import POSTURE, WORKSPACE, Environment, Transition
 
-
-@dataclass
-class PostureTransition(Transition):
-    """A transition with the joint positions (degrees) before (`q`) and after (`q_next`) the motion."""
-
-    q: np.ndarray | None = None
-    q_next: np.ndarray | None = None
+# The name the planar arm's transitions had before `Transition` declared the joint positions (kept for callers).
+PostureTransition = Transition
 
 
 def geometric_links(n: int, ratio: float = 3.0) -> list[float]:
@@ -48,8 +42,8 @@ def redundant_arm_config(n: int = 7, limit: float = 60.0, ratio: float = 3.0, no
     )
 
 
-class PlanarArm:
-    """Implements `confsm.env.Environment` for one task."""
+class PlanarArm(Environment):
+    """Implements `confsm.env.Environment` for one task (and `WorkspaceEnvironment` observed at the hand)."""
 
     state_dim = 2
 
@@ -65,6 +59,16 @@ class PlanarArm:
         self._time = 0.0
         self._last: np.ndarray | None = None
         self._fresh = False  # whether _last was observed at the current pose
+
+    @property
+    def capabilities(self) -> frozenset[str]:
+        # Workspace targets are hand points: a camera's pixels are not comparable with them.
+        return frozenset({POSTURE, WORKSPACE}) if self.cfg.observe == "hand" else frozenset({POSTURE})
+
+    @property
+    def home(self) -> np.ndarray:
+        """The rest posture `planar.home` (degrees)."""
+        return np.asarray(self.cfg.home, dtype=float)
 
     @property
     def joint_low(self) -> np.ndarray:
@@ -126,7 +130,7 @@ class PlanarArm:
         self._time += self._interval
         self._fresh = False
         s_next = self.observe()
-        return PostureTransition(
+        return Transition(
             s=None if s is None else s.copy(),
             s_next=s_next,
             u_commanded=u.copy(),

@@ -21,6 +21,7 @@ from __future__ import annotations
 import base64
 import json
 import logging
+import math
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -379,6 +380,17 @@ def write_steps(out: McapLog, records: Iterable) -> int:
     return n
 
 
+FIRST_WITHIN = 10.0  # wall s a recording waits for its first message before it gives up: nothing is up
+
+
+class NothingReceived(RuntimeError):
+    """A recording got no message within `within` wall s: no robot side is up where it listens."""
+
+    def __init__(self, within: float):
+        super().__init__(f"nothing received within {within:g} s")
+        self.within = within
+
+
 def record_robot(
     robot_cfg: RobotConfig,
     path: str | Path,
@@ -386,19 +398,25 @@ def record_robot(
     session: zenoh.Session,
     bus: can.BusABC,
     marker: MarkerConfig | None = None,
+    stop: threading.Event | None = None,
+    first_within: float = FIRST_WITHIN,
 ) -> dict[str, int]:
     """Record `robot_cfg`'s robot through `session` and `bus` for `duration` wall seconds (None: until
-    SIGINT/SIGTERM or KeyboardInterrupt); returns the message count per topic."""
-    with McapLog(path, robot_metadata(robot_cfg)) as out, RobotRecorder(out, robot_cfg, session, bus, marker):
-        try:
-            if duration is None:
-                from confsm.cli import wait_for_signal
+    `stop` is set; a set `stop` also ends a recording with a duration); returns the message count per topic.
 
-                wait_for_signal()
-            else:
-                time.sleep(duration)
-        except KeyboardInterrupt:
+    A recording that receives nothing within `first_within` wall s (or its duration, if shorter) and was
+    not stopped removes its file and raises NothingReceived."""
+    stop = stop if stop is not None else threading.Event()
+    end = math.inf if duration is None else time.monotonic() + duration
+    with McapLog(path, robot_metadata(robot_cfg)) as out, RobotRecorder(out, robot_cfg, session, bus, marker):
+        first = min(time.monotonic() + first_within, end)
+        while not out.counts and time.monotonic() < first and not stop.wait(0.05):
             pass
+        if out.counts:
+            stop.wait(None if duration is None else max(end - time.monotonic(), 0.0))
+    if not out.counts and not stop.is_set():
+        Path(path).unlink(missing_ok=True)
+        raise NothingReceived(min(first_within, duration if duration is not None else math.inf))
     # Counted once the file is closed: a camera callback still running as the recorder closes may write
     # one more message, and the counts must be the file's.
     return dict(out.counts)
@@ -462,7 +480,10 @@ def replay(
                         t0_wall, t0_log = time.monotonic(), message.log_time
                     delay = t0_wall + (message.log_time - t0_log) / 1e9 / speed - time.monotonic()
                     if delay > 0:
-                        time.sleep(delay)
+                        if stop is None:
+                            time.sleep(delay)
+                        elif stop.wait(delay):
+                            break  # stopped in a gap of the recording: at once, not after it
                 m = json.loads(message.data)
                 name = robot or channel.topic.strip("/").split("/", 1)[0]
                 if kind == "image":

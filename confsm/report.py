@@ -32,7 +32,7 @@ from matplotlib.artist import Artist  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from confsm.figures import save, write_comparison, write_run_figures  # noqa: E402
-from confsm.run_folder import STORE, eval_files, read_config, read_metrics  # noqa: E402
+from confsm.run_folder import CONFIG, STORE, RunFolderError, eval_files, read_config, read_metrics  # noqa: E402
 from confsm.state_space import default_tolerance, state_unit  # noqa: E402
 from confsm.store import SampleStore  # noqa: E402
 
@@ -50,6 +50,10 @@ class Run:
 
     def __init__(self, path: str | Path, label: str | None = None):
         self.path = Path(path)
+        if not self.path.is_dir():
+            raise RunFolderError(f"{self.path}: no such run folder")
+        if not (self.path / CONFIG).is_file():
+            raise RunFolderError(f"{self.path}: not a run folder (no {CONFIG})")
         self.cfg = read_config(self.path)
         self.metrics = read_metrics(self.path, missing_ok=True)
         self.label = label or self.cfg["name"]

@@ -1,39 +1,101 @@
 """Resuming a run: the learners brought back to where the last checkpoint and the stored samples left them.
 
-The samples of the checkpoint's epoch and before are added for learning; those stored after it are
-replayed (their confidence updates re-applied from the stored errors, so C is as it was), and the
-interrupted epoch goes on from the number of steps already stored.
+The samples of the checkpoint's epoch and before are added for learning. What happens to those stored
+after it depends on the world:
+- brought back to its state at the checkpoint (a simulator in lockstep: `World`), the interrupted epoch
+  is run again from its start, each step already stored taken again and checked against the store: the
+  resumed run is the same run, step for step;
+- otherwise (a real robot, a free-running world) they are replayed (their confidence updates re-applied
+  from the stored errors, so C is as it was) and the epoch goes on from the number of steps already
+  stored: nothing lost, nothing duplicated, but the world and the exploration RNG go on from elsewhere.
 """
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any, Protocol
 
 from confsm.learner import TaskLearner
+from confsm.robot_watch import RobotLost
 from confsm.run_folder import RunFolderError
-from confsm.store import SampleStore
+from confsm.store import SampleStore, StepRecord
+from drivers.sim_state import SimStateError, fetch_state, load_state
+
+log = logging.getLogger(__name__)
+
+
+class World(Protocol):
+    """The robot side's whole state at a stop (a simulated world in lockstep: physics, cards, cameras, time).
+
+    Fetched at each checkpoint, while every task thread is idle (a lockstep world stands still then), and
+    loaded into the robot side before a resumed run's environments connect to it."""
+
+    loaded: bytes | None  # the state loaded before the environments connected (None: none was)
+
+    def fetch(self) -> bytes | None:
+        """The state now; None when the robot side cannot give it (a real robot)."""
+
+    def load(self, state: bytes) -> None:
+        """Start the world from `state` when the learner's clock attaches; `loaded` stays None if it cannot."""
+
+
+class SimWorld:
+    """`World` of a robot side over Zenoh (`drivers.sim_state`): a simulator gives its state, a real robot none."""
+
+    def __init__(self, session: Any, robot: str) -> None:
+        self.session, self.robot = session, robot
+        self.loaded: bytes | None = None
+        self._gave = False
+
+    def fetch(self) -> bytes | None:
+        """The state now (None: a robot side without the capability); RobotLost once a world that gave its
+        state gives none (it went away: a checkpoint without it would resume as another run)."""
+        state = fetch_state(self.session, self.robot)
+        if state is None and self._gave:
+            raise RobotLost(f"confsm: robot {self.robot} lost: its world gave no state at the checkpoint")
+        self._gave = state is not None
+        return state
+
+    def load(self, state: bytes) -> None:
+        try:
+            load_state(self.session, self.robot, state)
+        except SimStateError as e:  # a real robot, another learner attached: the resume keeps the weaker promise
+            log.warning("robot %s did not take the run's world state: %s", self.robot, e)
+            return
+        self.loaded = state
 
 
 def restore(
-    learners: Mapping[str, TaskLearner], store: SampleStore, state: dict, done_epoch: int, where: str | Path
-) -> dict[str, int]:
-    """Load each learner from the checkpoint `state` of `done_epoch` and replay the store (`where`, for
-    errors) into it; returns, per task, the steps of epoch `done_epoch + 1` already stored."""
-    started = {}
+    learners: Mapping[str, TaskLearner],
+    store: SampleStore,
+    state: dict,
+    done_epoch: int,
+    where: str | Path,
+    replay: bool,
+) -> dict[str, list[StepRecord]]:
+    """Load each learner from the checkpoint `state` of `done_epoch` and add the stored samples up to it
+    (`where` names the store in errors); returns, per task, the steps of epoch `done_epoch + 1` already
+    stored, replayed into the learner if `replay`, else left to be taken again."""
+    after = {}
     for name, learner in learners.items():
-        learner.load_state_dict(state["tasks"][name])
+        saved = state["tasks"][name]
+        learner.load_state_dict(saved)
         learner.start_epoch()
+        later = []
         for rec in store.records(name):
             if rec.epoch <= done_epoch:
                 learner.add_sample(rec)
             else:
-                learner.apply(rec)  # replay: confidence, coverage, give-up counts, epoch counters
-        kept = store.count(name) - learner.epoch_stats["steps"]
-        if kept != state["tasks"][name]["total_steps"]:
+                later.append(rec)
+        if learner.total_steps != saved["total_steps"]:
             raise RunFolderError(
-                f"{where}: task {name} has {kept} steps up to epoch {done_epoch}, "
-                f"its checkpoint counted {state['tasks'][name]['total_steps']}"
+                f"{where}: task {name} has {learner.total_steps} steps up to epoch {done_epoch}, "
+                f"its checkpoint counted {saved['total_steps']}"
             )
-        started[name] = learner.epoch_stats["steps"]
-    return started
+        if replay:
+            for rec in later:
+                learner.apply(rec)  # confidence, coverage, give-up counts, epoch counters
+        after[name] = later
+    return after

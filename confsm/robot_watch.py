@@ -11,13 +11,13 @@ reconnects when a robot side is back and resumes from its store).
 from __future__ import annotations
 
 import signal
-import sys
 import threading
 from collections.abc import Callable
 from types import FrameType
 from typing import Any
 
-from drivers.liveliness import LivelinessWatcher, alive_key
+from confsm import progress
+from drivers.liveliness import LivelinessWatcher, alive_key, robots_alive
 
 ROBOT_SIDES = ("sim", "robot")  # the daemons that are the robot: the simulator, a real robot's side
 SAY_AFTER = 2.0  # wall s before a learner started without a robot says it is waiting for one
@@ -32,15 +32,13 @@ class RobotLost(RuntimeError):
         self.said = said
 
 
-def _say(line: str) -> None:
-    print(line, file=sys.stderr, flush=True)
-
-
 class RobotWatch:
     """Watches `robot`'s liveliness on `session`; `find()` waits for the robot side, `check()` raises once it
     is gone. Made in the main thread, it also interrupts that thread when the robot is lost."""
 
-    def __init__(self, session: Any, robot: str, then: str = "", say: Callable[[str], None] = _say, where: str = ""):
+    def __init__(
+        self, session: Any, robot: str, then: str = "", say: Callable[[str], None] = progress.say, where: str = ""
+    ):
         """`then` ends the line said when the robot is lost (what the learner does next); `where` names the
         endpoints the robot is looked for at."""
         self.robot, self.then, self.say, self.where = robot, then, say, where
@@ -54,21 +52,30 @@ class RobotWatch:
         if threading.current_thread() is threading.main_thread():
             self._main = threading.get_ident()
             self._old_handler = signal.signal(signal.SIGUSR1, self._interrupted)
+        self._session = session
         self._watcher = LivelinessWatcher(session, robot, self._on_change)
+
+    def _up(self) -> str:
+        """Which robots are up where this one was looked for (a misspelt name shows here)."""
+        up = robots_alive(self._session, ROBOT_SIDES)
+        return f"robots up: {', '.join(up)}" if up else "no robot is up there"
 
     def _tokens(self) -> str:
         return " or ".join(alive_key(self.robot, d) for d in ROBOT_SIDES)
 
     def find(self, timeout: float | None) -> str | None:
-        """Wait for the robot side's token, saying once after `SAY_AFTER` s that it is awaited; after
-        `timeout` wall s (None: never) raise RobotLost. Returns the robot's instance."""
+        """Wait for the robot side's token, saying once after `SAY_AFTER` s that it is awaited (and which
+        robots are up instead); after `timeout` wall s (None: never) raise RobotLost. Returns the robot's
+        instance."""
         daemon = self._watcher.wait_any(ROBOT_SIDES, SAY_AFTER if timeout is None else min(SAY_AFTER, timeout))
         if daemon is None:
             where = f" at {self.where}" if self.where else ""
-            self.say(f"confsm: waiting for robot {self.robot}: no {self._tokens()}{where} (is its side up?)")
+            self.say(
+                f"confsm: waiting for robot {self.robot}: no {self._tokens()}{where} (is its side up?); {self._up()}"
+            )
             daemon = self._watcher.wait_any(ROBOT_SIDES, None if timeout is None else max(timeout - SAY_AFTER, 0))
         if daemon is None:
-            raise RobotLost(f"confsm: no robot {self.robot}: no {self._tokens()} within {timeout:g} s")
+            raise RobotLost(f"confsm: no robot {self.robot}: no {self._tokens()} within {timeout:g} s; {self._up()}")
         self.daemon, self.instance = daemon, self._watcher.instance(daemon)
         return self.instance
 

@@ -2,7 +2,8 @@
 
 - `config.yaml` (`CONFIG`): the experiment config the run used;
 - `samples.sqlite` (`STORE`): every step (`confsm/store.py`);
-- `checkpoints/` (`CHECKPOINTS`): `epoch_NNN.pt`, one per epoch;
+- `checkpoints/` (`CHECKPOINTS`): `epoch_NNN.pt`, one per epoch, and beside each the world state the robot
+  side gave then (`epoch_NNN.world`, `world_file`; a simulator's, none for a real robot);
 - `metrics.jsonl` (`METRICS`): one JSON object per epoch;
 - `confidence.npz` (`CONFIDENCE`): per task, the control and prediction maps at the end of each of its epochs;
 - `eval/` (`EVAL`): the held-out evaluations, `<task>_epoch_NNN.npz` (`eval_file`);
@@ -30,6 +31,7 @@ CONFIDENCE = "confidence.npz"
 CONFIG = "config.yaml"
 LOCK = ".lock"
 EVAL = "eval"
+CHECKPOINT_GLOB = "epoch_[0-9][0-9][0-9].pt"
 
 
 RESUMABLE = ("epochs", "on_robot_lost")  # what a resume may change in a run's config
@@ -57,6 +59,19 @@ def read_confidence(run: str | Path) -> dict[str, np.ndarray]:
     """`confidence.npz`: `<task>.epochs`, `<task>.control`, `<task>.prediction` (epochs x grid)."""
     with np.load(Path(run) / CONFIDENCE) as z:
         return {k: z[k] for k in z.files}
+
+
+def world_file(run: str | Path, epoch: int) -> Path:
+    """Where the world state saved with the checkpoint of `epoch` goes."""
+    return Path(run) / CHECKPOINTS / f"epoch_{epoch:03d}.world"
+
+
+def saved_world(run: str | Path) -> bytes | None:
+    """The world state saved with the run's last checkpoint, to load into the robot side before a resume
+    connects to it; None without a checkpoint or when the robot side gave none."""
+    found = sorted((Path(run) / CHECKPOINTS).glob(CHECKPOINT_GLOB))
+    world = found[-1].with_suffix(".world") if found else None
+    return world.read_bytes() if world is not None and world.exists() else None
 
 
 def eval_file(run: str | Path, task: str, epoch: int) -> Path:

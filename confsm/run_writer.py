@@ -1,5 +1,5 @@
 """The one process writing a run folder (`confsm/run_folder.py` names its files): the lock, the config,
-the checkpoints, `metrics.jsonl` and `confidence.npz`.
+the checkpoints and the world states beside them, `metrics.jsonl` and `confidence.npz`.
 
 `RunFolder.open` takes the folder's lock (a second process resuming the same run would interleave
 its steps), refuses a fresh run in a folder that already holds one and, on resume, a config that
@@ -10,6 +10,7 @@ the store are known to be this run's.
 from __future__ import annotations
 
 import fcntl
+import hashlib
 import io
 import json
 from pathlib import Path
@@ -29,6 +30,7 @@ from confsm.run_folder import (
     STORE,
     RunFolderError,
     same_run,
+    world_file,
 )
 from confsm.store import (
     SampleStore,
@@ -98,10 +100,22 @@ class RunFolder:
             )
         return epoch
 
-    def save_checkpoint(self, epoch: int, state: dict[str, Any]) -> None:
-        """`checkpoints/epoch_NNN.pt`: `state` and the store's digest up to `epoch`."""
-        state = {"epoch": epoch, **state, "store_digest": self.store.digest(epoch)}
+    def save_checkpoint(self, epoch: int, state: dict[str, Any], world: bytes | None = None) -> None:
+        """`checkpoints/epoch_NNN.pt`: `state`, the store's digest up to `epoch` and the digest of `world`, the
+        robot side's world state, written first beside it (`epoch_NNN.world`): a checkpoint never names a
+        world file that is not there."""
+        path = world_file(self.out, epoch)
+        if world is None:
+            path.unlink(missing_ok=True)  # one of an earlier session that died before this epoch's checkpoint
+        else:
+            atomic_write_bytes(path, world)
+        digest = None if world is None else hashlib.sha256(world).hexdigest()
+        state = {"epoch": epoch, **state, "store_digest": self.store.digest(epoch), "world_digest": digest}
         save_checkpoint(checkpoint_path(self.out / CHECKPOINTS, epoch), state)
+
+    def saved_with(self, world: bytes) -> bool:
+        """Whether `world` is the world state the checkpoint resumed from was saved with."""
+        return self.state is not None and self.state.get("world_digest") == hashlib.sha256(world).hexdigest()
 
     def write_metrics(self, metrics: list[dict]) -> None:
         text = "".join(json.dumps(m) + "\n" for m in metrics)

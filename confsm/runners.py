@@ -211,10 +211,8 @@ def open_executor(runner: Runner, jobs: int, scheduler: str | Any | None = None)
     if isinstance(scheduler, Executor):
         yield scheduler
         return
-    try:
-        from distributed import Client
-    except ImportError:
-        raise RuntimeError("--scheduler needs Dask distributed: pip install 'confsm[cluster]'") from None
+    from distributed import Client  # without the [cluster] extra the command says which one to install
+
     if isinstance(scheduler, Client):
         yield scheduler.get_executor(pure=False)
         return

@@ -14,7 +14,8 @@ Checkpoints are `torch.save` files written to a temporary name, fsynced and rena
 (`os.replace`), loaded with `torch.load(weights_only=True)`: they hold only tensors and plain
 Python values (RNG states as dicts of ints). A checkpoint names its epoch and the store's digest at
 that epoch (`SampleStore.digest`), so a checkpoint of another epoch or run is refused on resume.
-A damaged store or checkpoint is a `RunFolderError` naming the file.
+A damaged store or checkpoint is a `RunFolderError` naming the file. A resumed run that takes the
+steps of its interrupted epoch again checks each against the stored one (`step_differences`).
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from confsm.run_folder import RunFolderError
+from confsm.run_folder import CHECKPOINT_GLOB, RunFolderError
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS samples (
@@ -132,6 +133,11 @@ def _decode(name: str, v: Any) -> Any:
     if name in ("clipped", "valid", "scored"):
         return bool(v)
     return v
+
+
+def step_differences(a: StepRecord, b: StepRecord) -> list[str]:
+    """The fields in which two steps differ as stored, the robot instance aside (a resumed run's is another)."""
+    return [n for n in _COLUMNS if n != "robot" and _encode(n, getattr(a, n)) != _encode(n, getattr(b, n))]
 
 
 class SampleStore:
@@ -250,5 +256,5 @@ def checkpoint_path(folder: str | Path, epoch: int) -> Path:
 
 
 def latest_checkpoint(folder: str | Path) -> Path | None:
-    found = sorted(Path(folder).glob("epoch_[0-9][0-9][0-9].pt"))
+    found = sorted(Path(folder).glob(CHECKPOINT_GLOB))
     return found[-1] if found else None

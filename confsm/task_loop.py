@@ -4,13 +4,14 @@ Each task of the epoch's stage explores in its own thread (tasks run concurrentl
 pacing itself in robot time), every step stored as it is taken. The tasks of earlier stages run as
 servos toward their goals and later ones hold or babble, in threads beside them, nothing recorded,
 until the last learning task is done. A task whose state is unseen `home_after_lost` steps in a row
-is moved home (the pose the run started from).
+is moved home (the pose the run started from). A resumed run in a world brought back to its checkpoint
+takes the interrupted epoch's stored steps again: each is checked against the stored one, not stored twice.
 """
 
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -20,7 +21,8 @@ from confsm.env import Environment, TaskThreads
 from confsm.learner import TaskLearner
 from confsm.progress import Progress
 from confsm.robot_watch import RobotWatch
-from confsm.store import SampleStore
+from confsm.run_folder import RunFolderError
+from confsm.store import SampleStore, StepRecord, step_differences
 
 
 class TaskLoop:
@@ -71,12 +73,19 @@ class TaskLoop:
 
         return seen
 
-    def explore(self, epoch: int, started: Mapping[str, int], store: SampleStore) -> None:
-        """Run epoch `epoch`'s steps from `started` (per task) on, each stored in `store`."""
+    def explore(
+        self,
+        epoch: int,
+        started: Mapping[str, int],
+        store: SampleStore,
+        again: Mapping[str, Sequence[StepRecord]] | None = None,
+    ) -> None:
+        """Run epoch `epoch`'s steps from `started` (per task) on, each stored in `store`; the first steps of
+        a task in `again` are taken again: each must be the stored one there (else a RunFolderError)."""
 
         def run(name: str) -> None:
             learner, env, seen = self.learners[name], self.envs[name], self.homing(name)
-            k_total = self.cfg.steps(name)
+            k_total, stored = self.cfg.steps(name), (again or {}).get(name, ())
             s = env.observe()
             for step in range(started[name], k_total):
                 choice = learner.choose(s)
@@ -86,7 +95,15 @@ class TaskLoop:
                     self.robot.check()  # a step of a robot that vanished is not stored
                     rec.robot = self.robot.instance
                 learner.apply(rec)
-                store.add(rec)
+                if step < len(stored):
+                    differ = step_differences(rec, stored[step])
+                    if differ:
+                        raise RunFolderError(
+                            f"{store.path}: task {name}, epoch {epoch} step {step} taken again is not the stored "
+                            f"step ({', '.join(differ)} differ): the world is not as it was at the checkpoint"
+                        )
+                else:
+                    store.add(rec)
                 s = seen(tr.s_next)
                 st = learner.epoch_stats
                 self.progress.live(

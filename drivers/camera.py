@@ -225,6 +225,15 @@ class CameraPublisher(Closing):
                 self._pub.put(encode_frame(self._seq, stamp, rgb, cfg.encoding, cfg.jpeg_quality))
             return self._seq
 
+    def get_state(self) -> dict:
+        """What decides the next frames' fate (the drop stream), as plain values: a simulator's snapshot."""
+        version, internal, gauss = self._drops.getstate()
+        return {"drops": [version, list(internal), gauss]}
+
+    def set_state(self, state: dict) -> None:
+        version, internal, gauss = state["drops"]
+        self._drops.setstate((version, tuple(internal), gauss))
+
     def close(self) -> None:
         if self.cfg.drop:
             log.info(
@@ -340,8 +349,9 @@ class CameraSubscriber(Closing):
                 self._frame = frame
             if self._waiting:
                 self._cond.notify_all()
-        if self._clock is not None:
-            self._clock.count(images=1)
+        if self._clock is not None:  # the lockstep barrier counts frames by their capture stamp
+            stamp = frame.stamp if frame is not None else _HEADER.unpack_from(pending.to_bytes())[5]
+            self._clock.count(images=(stamp,))
         return True
 
     def _skip(self, why: object) -> None:

@@ -20,20 +20,23 @@ import struct
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
 import zenoh
 
 from drivers.liveliness import declare_alive
-from drivers.lockstep import CLIENT_PREFIX, Announcement, reached, sync_key
+from drivers.lockstep import CLIENT_PREFIX, TIME_TOLERANCE, Announcement, reached, sync_key
 from drivers.teardown import Closing
 
 log = logging.getLogger(__name__)
 
-_TICK = struct.Struct("<dQQQB")  # robot time, stop number, CAN frames the cards sent, camera frames published, flags
+# Robot time, stop number, CAN frames the cards sent and camera frames published so far, flags, and of those the
+# ones sent during the advance that ended at this stop (stamped after the previous stop).
+_TICK = struct.Struct("<dQQQBII")
 _LOCKSTEP = 1
+_PACED = 2  # a lockstep world running free because no lockstep client is attached (`sim.sync: auto`)
 HELLO_PERIOD = 0.2  # wall s between announcements of a client that has seen no tick yet
 BARRIER_TIMEOUT = 1.0  # wall s a tick waits for the frames it counts before it is applied anyway
 
@@ -59,7 +62,7 @@ class RobotTime(Protocol):
 
     def notify(self) -> None: ...
 
-    def count(self, sent: int = 0, received: int = 0, images: int = 0) -> None: ...
+    def count(self, sent: int = 0, received: Sequence[float] = (), images: Sequence[float] = ()) -> None: ...
 
     def track(self, can: bool = False, cameras: bool = False) -> None: ...
 
@@ -71,14 +74,18 @@ class Tick:
     frames: int = 0  # CAN frames the cards had sent when the tick was published
     images: int = 0  # camera frames the robot had published then
     lockstep: bool = False
+    paced: bool = False  # a lockstep world between clients, paced at its realtime factor: not a stop
+    burst: int = 0  # of `frames`, those the cards sent during the advance to this stop
+    burst_images: int = 0  # of `images`, those published during the advance
 
     def encode(self) -> bytes:
-        return _TICK.pack(self.time, self.seq, self.frames, self.images, _LOCKSTEP if self.lockstep else 0)
+        flags = (_LOCKSTEP if self.lockstep else 0) | (_PACED if self.paced else 0)
+        return _TICK.pack(self.time, self.seq, self.frames, self.images, flags, self.burst, self.burst_images)
 
     @classmethod
     def decode(cls, data: bytes) -> Tick:
-        t, seq, frames, images, flags = _TICK.unpack(data)
-        return cls(t, seq, frames, images, bool(flags & _LOCKSTEP))
+        t, seq, frames, images, flags, burst, burst_images = _TICK.unpack(data)
+        return cls(t, seq, frames, images, bool(flags & _LOCKSTEP), bool(flags & _PACED), burst, burst_images)
 
 
 class ClockPublisher(Closing):
@@ -89,8 +96,18 @@ class ClockPublisher(Closing):
             clock_key(robot), congestion_control=zenoh.CongestionControl.BLOCK, express=True
         )
 
-    def publish(self, t: float, seq: int = 0, frames: int = 0, images: int = 0, lockstep: bool = False) -> None:
-        self._pub.put(Tick(t, seq, frames, images, lockstep).encode())
+    def publish(
+        self,
+        t: float,
+        seq: int = 0,
+        frames: int = 0,
+        images: int = 0,
+        lockstep: bool = False,
+        paced: bool = False,
+        burst: int = 0,
+        burst_images: int = 0,
+    ) -> None:
+        self._pub.put(Tick(t, seq, frames, images, lockstep, paced, burst, burst_images).encode())
 
     def close(self) -> None:
         self._pub.undeclare()
@@ -154,8 +171,11 @@ class Clock(Closing):
         self._pending: Tick | None = None  # a lockstep tick waiting for the cards' frames
         self._pending_since = 0.0
         self._sent = 0  # CAN frames the host sent
-        self._received = 0  # CAN frames the host received from the cards
-        self._images = 0  # camera frames received by the subscribers that use this clock
+        # Lockstep: CAN frames from the cards and camera frames that arrived stamped after the latest tick
+        # taken (what the next tick's burst counts: frames of earlier stops, or from before this client's bus
+        # and cameras opened, never count; a client joining a running world waits for nothing it cannot get).
+        self._fresh = 0
+        self._fresh_images = 0
         self._can = self._cams = False  # whether the tick barrier counts CAN frames, camera frames
         self.barrier_timeouts = 0
         # Lockstep scheduling: participant threads (ident -> key), the one allowed to run, the blocked ones.
@@ -167,6 +187,7 @@ class Clock(Closing):
         self._number = 0
         self._last: tuple | None = None  # the last announcement's content
         self._hello_at = 0.0
+        self._closed = False
         self._announce = session.declare_publisher(sync_key(robot, self.client), express=True)
         self._token = declare_alive(session, robot, CLIENT_PREFIX + self.client)
         self._sub = session.declare_subscriber(clock_key(robot), self._on_tick)
@@ -180,6 +201,8 @@ class Clock(Closing):
             log.warning("%s: skipped a %d-byte tick (a tick is %d bytes)", clock_key(self.robot), len(data), _TICK.size)
             return
         tick = Tick.decode(data)
+        if tick.paced:  # no lockstep client attached yet: our announcements attach us, the next tick is a stop
+            return
         with self._cond:
             if not tick.lockstep:
                 self._lockstep = False
@@ -202,22 +225,25 @@ class Clock(Closing):
         tick = self._pending
         if tick is None:
             return
-        behind = (self._can and self._received < tick.frames) or (self._cams and self._images < tick.images)
+        behind = self._t is not None and (
+            (self._can and self._fresh < tick.burst) or (self._cams and self._fresh_images < tick.burst_images)
+        )
         if behind and not force:
             return
         if behind:
             self.barrier_timeouts += 1
             log.warning(
-                "%s: tick %d counts %d CAN and %d camera frames, %d and %d arrived within %g s",
+                "%s: tick %d: the cards sent %d CAN and %d camera frames since the last stop, %d and %d arrived "
+                "within %g s",
                 clock_key(self.robot),
                 tick.seq,
-                tick.frames,
-                tick.images,
-                self._received,
-                self._images,
+                tick.burst,
+                tick.burst_images,
+                self._fresh,
+                self._fresh_images,
                 BARRIER_TIMEOUT,
             )
-            self._received, self._images = max(self._received, tick.frames), max(self._images, tick.images)
+        self._fresh = self._fresh_images = 0
         self._pending = None
         self._t, self._seq, self._lockstep = tick.time, tick.seq, True
         self._cond.notify_all()
@@ -250,6 +276,8 @@ class Clock(Closing):
 
     def _say(self, force: bool = False) -> None:
         """Announce what the blocked participants wait for (lock held; the put does not call back here)."""
+        if self._closed:
+            return
         waits = list(self._waits.values())
         hold = any(w.holds and not w.timed_out for w in waits)
         untils = [w.until for w in waits if w.until is not None]
@@ -264,13 +292,15 @@ class Clock(Closing):
 
     # ------------------------------------------------------------ hooks for the HAL
 
-    def count(self, sent: int = 0, received: int = 0, images: int = 0) -> None:
-        """CAN frames the host sent, frames from the cards it has fully processed, camera frames that
-        arrived (a lockstep tick is applied once they are all here)."""
+    def count(self, sent: int = 0, received: Sequence[float] = (), images: Sequence[float] = ()) -> None:
+        """CAN frames the host sent; the robot-time stamps of frames from the cards it has fully processed
+        and of camera frames that arrived (a lockstep tick is applied once those of its advance are here)."""
         with self._cond:
             self._sent += sent
-            self._received += received
-            self._images += images
+            if self._t is not None:
+                after = self._t + TIME_TOLERANCE
+                self._fresh += sum(1 for s in received if s > after)
+                self._fresh_images += sum(1 for s in images if s > after)
             if not self._lockstep:
                 if images:
                     self._cond.notify_all()
@@ -429,6 +459,8 @@ class Clock(Closing):
             del self._ready[me]
 
     def close(self) -> None:
+        with self._cond:
+            self._closed = True  # a tick arriving meanwhile must not announce on an undeclared publisher
         self._sub.undeclare()
         self._token.undeclare()
         self._announce.undeclare()
@@ -470,7 +502,7 @@ class WallClock(Closing):
         with self._cond:
             self._cond.notify_all()
 
-    def count(self, sent: int = 0, received: int = 0, images: int = 0) -> None:
+    def count(self, sent: int = 0, received: Sequence[float] = (), images: Sequence[float] = ()) -> None:
         """Frame counts matter only to a lockstep simulator; a frame may end a wait."""
         if images:
             self.notify()

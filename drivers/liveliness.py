@@ -21,6 +21,18 @@ def alive_key(robot: str, daemon: str) -> str:
     return f"{robot}/alive/{daemon}"
 
 
+def robots_alive(session: zenoh.Session, daemons: tuple[str, ...], timeout: float = 1.0) -> list[str]:
+    """The robots with one of `daemons` alive on the network `session` reaches (a liveliness query of
+    `*/alive/*`, answered within `timeout` wall s), sorted."""
+    found = set()
+    for reply in session.liveliness().get(alive_key("*", "*"), timeout=timeout):
+        if reply.ok is not None:
+            robot, _, daemon = str(reply.ok.key_expr).partition("/alive/")
+            if daemon in daemons:
+                found.add(robot)
+    return sorted(found)
+
+
 class LivelinessTimeout(TimeoutError):
     """A daemon did not appear (or disappear) within the timeout."""
 

@@ -91,6 +91,8 @@ class LockstepServer:
         self._gone: set[str] = set()
         self._changed = False
         self.malformed = 0
+        self._base = 0  # frames the world had received when its clients attached: nobody's to wait for
+        self._departed = 0  # CAN frames announced by clients that have left since
         self._sub = session.declare_subscriber(sync_key(robot, "*"), self._on_announcement)
         self._watcher = LivelinessWatcher(session, robot, on_change=self._on_liveliness)
 
@@ -116,7 +118,8 @@ class LockstepServer:
         client = name.removeprefix(CLIENT_PREFIX)
         with self._cond:
             self._gone.add(client)
-            if self._clients.pop(client, None) is not None:
+            if (gone := self._clients.pop(client, None)) is not None:
+                self._departed += gone.sent  # its frames arrived (or never will): no longer waited for
                 self._changed = True
                 self._cond.notify_all()
 
@@ -129,10 +132,16 @@ class LockstepServer:
         with self._cond:
             return any(a.ack < seq for a in self._clients.values())
 
-    def frames_sent(self) -> int:
-        """CAN frames the clients say they have sent, all together."""
+    def rebase(self, frames_received: int) -> None:
+        """Clients attach to a world that had none, which has received `frames_received` frames so far."""
         with self._cond:
-            return sum(a.sent for a in self._clients.values())
+            self._base, self._departed = frames_received, 0
+
+    def frames_sent(self) -> int:
+        """CAN frames the world must have received before it advances: what its clients say they sent (all
+        together, those that left included) after what it had received when they attached (`rebase`)."""
+        with self._cond:
+            return self._base + self._departed + sum(a.sent for a in self._clients.values())
 
     def plan(self, seq: int, frames_received: int) -> Plan | None:
         """How far to advance after tick `seq`, or None to hold (a client computes, holds, or has frames in flight)."""
@@ -142,7 +151,7 @@ class LockstepServer:
                 return None
             if any(a.ack != seq or a.hold for a in self._clients.values()):
                 return None
-            if sum(a.sent for a in self._clients.values()) > frames_received:
+            if self._base + self._departed + sum(a.sent for a in self._clients.values()) > frames_received:
                 return None
             until = min(a.until for a in self._clients.values())
             cameras = frozenset(c for a in self._clients.values() for c in a.cameras)

@@ -153,6 +153,8 @@ class RealRobot:
         self.clock: WallClockPublisher | None = None
         self._token = None
         self._started = False
+        self._stopped = threading.Event()
+        self.error: BaseException | None = None  # nothing here ends on its own: a camera that fails is counted
 
     def start(self) -> RealRobot:
         if self._started:
@@ -180,8 +182,13 @@ class RealRobot:
         )
         return self
 
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until `stop()` (up to `timeout`); True if stopped."""
+        return self._stopped.wait(timeout)
+
     def stop(self) -> None:
         """Undeclare everything, release the cameras, close an own session. Idempotent."""
+        self._stopped.set()
         release(self, ("_token", "undeclare"), ("clock", "close"))
         for cam in self.cameras.values():
             cam.close()

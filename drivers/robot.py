@@ -5,11 +5,12 @@ from __future__ import annotations
 import importlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from drivers import config
 from drivers.camera_config import CameraConfig
 from drivers.can.config import CanConfig
+from drivers.extras import extra_for
 from drivers.security import SecurityConfig, apply_to_robot
 from drivers.zenoh_session import ZenohConfig
 
@@ -39,6 +40,22 @@ class RobotConfig:
             raise ValueError("a robot name usable as a Zenoh key prefix (no '/' or '*')")
 
 
+class RobotSide(Protocol):
+    """What a robot driver (`driver:` of a robot config: a simulator, `drivers.real.RealRobot`) offers the
+    command that runs it: `confsm sim` and `confsm robot` start it, wait until a signal or until its own
+    loop ends (`wait` true; `error` says why), then stop it."""
+
+    session: Any  # the Zenoh session it serves on
+
+    error: BaseException | None  # what ended it, if it failed
+
+    def start(self) -> RobotSide: ...
+
+    def wait(self, timeout: float | None = None) -> bool: ...
+
+    def stop(self) -> None: ...
+
+
 def load_robot(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> RobotConfig:
     cfg = config.load(RobotConfig, path, overrides)
     apply_to_robot(cfg, path)  # security: paths from the YAML's folder, into zenoh and the CAN bus config
@@ -53,4 +70,6 @@ def load_object(spec: str) -> Any:
     try:
         return getattr(importlib.import_module(module), attr)
     except (ImportError, AttributeError) as e:
+        if extra_for(e):
+            raise  # the name is right, an extra it needs is not installed: the command names the extra
         raise config.ConfigError("", "driver", "an importable 'module:attr'", spec) from e

@@ -209,7 +209,15 @@ class RobotClient:
                 )
             if on_demand is None:
                 on_demand = not getattr(self.clock, "lockstep", False)
-            self.cameras[name] = CameraSubscriber(
-                self.session, self.robot.name, name, on_demand=on_demand, clock=self.clock
-            )
+            sub = CameraSubscriber(self.session, self.robot.name, name, on_demand=on_demand, clock=self.clock)
+            if not on_demand:
+                # Frames are checked against the camera's own description from now on; and the query's reply
+                # comes back on the link the subscription went out on, so the robot side routes the next
+                # frame to it (a lockstep world renders a frame once, for the clients waiting).
+                try:
+                    sub.info(self.timeouts.connect)
+                except BaseException:
+                    sub.close()
+                    raise
+            self.cameras[name] = sub
         return self.cameras[name]

@@ -35,7 +35,13 @@ def release(owner: object, *steps: tuple[str, str]) -> None:
             setattr(owner, attr, None)
 
 
-def stop_on_signals(*signals: int) -> threading.Event:
+class SignalStop(threading.Event):
+    """The event `stop_on_signals` returns; `signum` is the first of its signals that arrived (None before)."""
+
+    signum: int | None = None
+
+
+def stop_on_signals(*signals: int) -> SignalStop:
     """An event set once one of `signals` (default: SIGINT, SIGTERM) arrives; call from the main thread.
 
     The Python handler does not set it: that handler runs in the main thread, which may be inside the
@@ -43,7 +49,7 @@ def stop_on_signals(*signals: int) -> threading.Event:
     The interpreter's C handler writes each signal's number to a pipe (`signal.set_wakeup_fd`); a thread
     reads it and sets the event."""
     wanted = frozenset(signals or (signal.SIGINT, signal.SIGTERM))
-    stop = threading.Event()
+    stop = SignalStop()
     r, w = os.pipe()
     os.set_blocking(w, False)
     signal.set_wakeup_fd(w)
@@ -52,8 +58,10 @@ def stop_on_signals(*signals: int) -> threading.Event:
 
     def watch() -> None:
         while got := os.read(r, 64):
-            if wanted.intersection(got):  # other signals with Python handlers (SIGUSR1) write there too
-                stop.set()
+            for sig in got:
+                if sig in wanted:  # other signals with Python handlers (SIGUSR1) write there too
+                    stop.signum = stop.signum or sig
+                    stop.set()
 
     threading.Thread(target=watch, name="signals", daemon=True).start()
     return stop

@@ -21,19 +21,33 @@ plus the simulated time.
   while a client waits for it. The frames the cards emit during an advance (stamped when emitted)
   go onto the bus as one burst just before the tick: nobody can act on them earlier, and a host
   taking them in while physics runs would trade the GIL with every `mj_step` (which releases it).
+  With no client the world holds still.
+- `auto` (`confsm sim`'s default): paced as `free` while no lockstep client is attached, so loggers,
+  viewers and recorders see a live robot (but for a world holding a state armed for its next client);
+  lockstep while one is. Its paced ticks say so, and a
+  lockstep client waits for the first lockstep tick. The first client of a world nobody has
+  commanded starts it as it was built (epoch moved to the present), so a learner against
+  `confsm sim` takes the embedded run's samples.
+
+The world's state (`drivers.sim_state`, `<robot>/sim/state`): a lockstep or auto world answers a
+query with its state at the current stop, and arms a state sent to it as the start of its next
+lockstep client (a resumed run is then the run it continues).
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import logging
 import math
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import can
+import msgpack
 import zenoh
 
 from drivers.camera import CameraPublisher
@@ -45,6 +59,7 @@ from drivers.config import ConfigError
 from drivers.liveliness import LivelinessWatcher, declare_alive
 from drivers.lockstep import LockstepServer
 from drivers.robot import RobotConfig, load_robot
+from drivers.sim_state import STATE_VERSION, state_key
 from drivers.teardown import release, stop_on_signals
 from drivers.zenoh_session import open_session
 from sim_bridge.world import World
@@ -55,6 +70,7 @@ DAEMON = "sim"  # liveliness token <robot>/alive/sim
 MAX_LAG = 0.5  # wall s behind schedule before a paced loop stops trying to catch up
 HOLD_WAIT = 0.05  # wall s a holding lockstep world waits between looks at the bus (strangers' queries)
 RETICK = 0.1  # wall s a client may stay behind the latest tick before the world publishes it again
+STATE_WAIT = 10.0  # wall s a state query waits for the world loop to take it
 
 
 @dataclass
@@ -71,6 +87,16 @@ class LoopStats:
     @property
     def realtime_factor(self) -> float:
         return self.robot_time / self.wall_time if self.wall_time > 0 else 0.0
+
+
+@dataclass
+class _StateRequest:
+    """A `<robot>/sim/state` query handed to the world thread: fetch (no payload) or arm `payload`."""
+
+    payload: bytes | None
+    result: bytes = b""
+    error: str | None = None
+    done: threading.Event = field(default_factory=threading.Event)
 
 
 class SimBridge:
@@ -94,6 +120,7 @@ class SimBridge:
         self.clock: ClockPublisher | None = None
         self.sync: LockstepServer | None = None
         self._token = None
+        self._state_queryable = None
         try:
             self.bus = make_bus(robot_cfg.can.bus)
             # A MuJoCo actuator's set point is a plain write: cards holding still skip the steps between
@@ -104,8 +131,9 @@ class SimBridge:
             for name, cam in robot_cfg.cameras.items():
                 self.cameras[name] = CameraPublisher(self.session, robot_cfg.name, name, cam)
             self.clock = ClockPublisher(self.session, robot_cfg.name)
-            if self.sim.sync == "lockstep":
+            if self.sim.sync != "free":
                 self.sync = LockstepServer(self.session, robot_cfg.name)
+                self._state_queryable = self.session.declare_queryable(state_key(robot_cfg.name), self._on_state)
         except BaseException:
             self._release()
             raise
@@ -113,6 +141,15 @@ class SimBridge:
         self.error: BaseException | None = None  # what ended the world loop, if it failed
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._period_ms = {name: 1000.0 / cam.rate_hz for name, cam in robot_cfg.cameras.items()}
+        self._due_ms = dict.fromkeys(self.cameras, 0.0)  # first frame right away
+        self._next_due = min(self._due_ms.values(), default=math.inf)
+        self._seq = 0  # lockstep stops made
+        self._burst = (0, 0)  # CAN and camera frames sent during the advance to the latest stop
+        self._requests: collections.deque[_StateRequest] = collections.deque()
+        # The state the next lockstep client starts from, and whether its epoch moves to the present: an auto
+        # world starts its first client as it was built unless someone commanded it before (frames came in).
+        self._start: tuple[dict, bool] | None = (self._state(), True) if self.sim.sync == "auto" else None
 
     # ------------------------------------------------------------ life cycle
 
@@ -142,7 +179,7 @@ class SimBridge:
         self._release()
 
     def _release(self) -> None:
-        release(self, ("sync", "close"), ("_token", "undeclare"))
+        release(self, ("_state_queryable", "undeclare"), ("sync", "close"), ("_token", "undeclare"))
         for pub in self.cameras.values():
             pub.close()
         self.cameras = {}
@@ -164,7 +201,8 @@ class SimBridge:
             self._loop()
         except Exception as e:
             self.error = e
-            log.exception("%s: world loop failed", self.cfg.name)
+            log.debug("%s: world loop failed", self.cfg.name, exc_info=True)
+            release(self, ("_token", "undeclare"))  # the robot is gone: learners hear it from its liveliness
         finally:
             self.world.close()  # the renderers' OpenGL contexts belong to this thread
 
@@ -196,11 +234,103 @@ class SimBridge:
         pub.publish(self.world.render(name, out=pub.buffer), self.epoch + self.world.time)  # in place: no copy
         self.stats.frames[name] += 1
 
-    def _start_schedule(self) -> float:
-        self._period_ms = {name: 1000.0 / cam.rate_hz for name, cam in self.cfg.cameras.items()}
-        self._due_ms = dict.fromkeys(self.cameras, float(self.world.ms))  # first frame right away
+    # ------------------------------------------------------------ the world's state
+
+    def _state(self) -> dict:
+        """Everything the next steps depend on, as plain values (`drivers.sim_state`); not the counters of
+        frames sent and received, which clients count on and which only grow."""
+        return {
+            "version": STATE_VERSION,
+            "robot": self.cfg.name,
+            "model": self.sim.model,
+            "epoch": self.epoch,
+            "world": self.world.get_state(),
+            "rack": self.rack.get_state(),
+            "cameras": {n: {"due_ms": self._due_ms[n], **pub.get_state()} for n, pub in self.cameras.items()},
+        }
+
+    def _check_state(self, state: dict) -> None:
+        """ValueError unless `state` is one of this world's (the same robot, model, boards and cameras)."""
+        if not isinstance(state, dict) or state.get("version") != STATE_VERSION:
+            raise ValueError(f"expected a version {STATE_VERSION} state")
+        if (state["robot"], state["model"]) != (self.cfg.name, self.sim.model):
+            raise ValueError(f"a state of robot {state['robot']} ({state['model']}), this is {self.cfg.name}")
+        if sorted(state["cameras"]) != sorted(self.cameras):
+            raise ValueError(f"a state of cameras {sorted(state['cameras'])}, this robot has {sorted(self.cameras)}")
+        self.world.check_state(state["world"])
+        self.rack.check_state(state["rack"])
+
+    def _apply_state(self, state: dict, rebase: bool) -> None:
+        """Bring the world back to `state`; with `rebase`, its robot time starts at the present (time never
+        runs backwards for whoever watches), else at the state's own."""
+        epoch = round(self.epoch + self.world.time, 3) if rebase else state["epoch"]
+        self.world.set_state(state["world"])
+        self.rack.set_state(state["rack"])
+        self.epoch = self.rack.epoch = epoch
+        for name, pub in self.cameras.items():
+            self._due_ms[name] = state["cameras"][name]["due_ms"]
+            pub.set_state(state["cameras"][name])
         self._next_due = min(self._due_ms.values(), default=math.inf)
-        return time.monotonic()
+
+    def _on_state(self, query: zenoh.Query) -> None:
+        """`<robot>/sim/state` (Zenoh's thread): the world thread answers between its steps."""
+        req = _StateRequest(query.payload.to_bytes() if query.payload is not None else None)
+        self._requests.append(req)
+        if not req.done.wait(STATE_WAIT):
+            query.reply_err(f"the world loop of {self.cfg.name} did not take the query within {STATE_WAIT:g} s")
+        elif req.error is not None:
+            query.reply_err(req.error)
+        else:
+            query.reply(state_key(self.cfg.name), req.result)
+
+    def _serve_states(self) -> None:
+        """Answer the state queries that came in (world thread, at a stop)."""
+        while self._requests:
+            req = self._requests.popleft()
+            try:
+                if req.payload is None:
+                    req.result = msgpack.packb(self._state())
+                elif self.sync.clients():
+                    req.error = f"{self.cfg.name}: a lockstep client is attached (one commander at a time)"
+                else:
+                    state = msgpack.unpackb(req.payload, strict_map_key=False)
+                    self._check_state(state)
+                    self._start = (state, False)
+                    req.result = b"armed"
+                    log.info(
+                        "%s: a state at robot time %.3f armed for the next learner",
+                        self.cfg.name,
+                        state["epoch"] + state["world"]["ms"] / 1000,
+                    )
+            except (ValueError, KeyError, TypeError, msgpack.UnpackException) as e:
+                req.error = f"{self.cfg.name}: not a state of this world ({e})"
+            finally:
+                req.done.set()
+
+    def _armed(self) -> bool:
+        """Whether a state sent to the world waits for its learner: the world holds still until it attaches
+        (running on, it would send frames stamped after the state's time to a learner about to start)."""
+        return self._start is not None and not self._start[1]
+
+    def _attach(self) -> None:
+        """The first lockstep client arrived: start it from the armed state, if any, and tick."""
+        start, self._start = self._start, None
+        if start is not None:
+            state, rebase = start
+            if rebase and self.rack.frames_received:
+                log.info("%s: commanded before a learner attached: it goes on from where it is", self.cfg.name)
+            else:
+                self._apply_state(state, rebase)
+        self.sync.rebase(self.rack.frames_received)  # frames before now are nobody's to wait for
+        self._seq += 1
+        self._burst = (0, 0)
+        self._tick()
+
+    def _tick(self, paced: bool = False) -> None:
+        """Publish the stop (`drivers.clock.Tick`) with what the advance to it sent (`_burst`)."""
+        burst, images = self._burst
+        t, frames = self.epoch + self.world.time, self.rack.frames_sent
+        self.clock.publish(t, self._seq, frames, self._images(), True, paced, burst, images)
 
     def _quiet_ms(self, target: int | float) -> int:
         """How many ms physics may advance in one call from now: up to the next ms at which a card needs a
@@ -218,13 +348,23 @@ class SimBridge:
         return max(1, int(nxt) - ms) if nxt != math.inf else 1
 
     def _loop_free(self) -> None:
+        wall0 = time.monotonic()
+        self._run_paced(lambda: False, wall0)
+        self.stats.wall_time = time.monotonic() - wall0
+
+    def _run_paced(self, attached: Callable[[], bool], wall0: float) -> None:
+        """Step at `realtime_factor` (free, or an auto world with no lockstep client) until stopped or, looked
+        at with every clock tick, `attached()`. An auto world's ticks say they are paced (lockstep clients
+        wait for a lockstep one)."""
         world, rack, stats = self.world, self.rack, self.stats
         rtf = None if self.sim.realtime_factor == "max" else float(self.sim.realtime_factor)
         on_demand = self.sim.render_on_demand
         clock_every = self.sim.clock_period_ms
-        wall0 = self._start_schedule()
-        base_wall, base_ms = wall0, world.ms
+        auto = self.sync is not None
+        base_wall, base_ms = time.monotonic(), world.ms
         while not self._stop.is_set():
+            if self._requests:
+                self._serve_states()
             rack.tick(world.time)
             world.step_ms()
             ms = world.ms
@@ -234,9 +374,14 @@ class SimBridge:
                 else:
                     self._publish_frame(name, pub)
             if ms % clock_every == 0:
-                self.clock.publish(self.epoch + world.time, frames=rack.frames_sent, images=self._images())
+                if auto:
+                    self._tick(paced=True)
+                else:
+                    self.clock.publish(self.epoch + world.time, frames=rack.frames_sent, images=self._images())
                 stats.robot_time = world.time
                 stats.wall_time = time.monotonic() - wall0
+                if attached():
+                    return
             if rtf is not None:
                 ahead = base_wall + (ms - base_ms) * 1e-3 / rtf - time.monotonic()
                 if ahead > 1e-3:
@@ -244,23 +389,34 @@ class SimBridge:
                 elif ahead < -MAX_LAG:  # e.g. the process was suspended: do not sprint to catch up
                     base_wall, base_ms = time.monotonic(), ms
                     stats.resyncs += 1
-        stats.wall_time = time.monotonic() - wall0
 
     def _loop_lockstep(self) -> None:
         world, rack, stats, sync = self.world, self.rack, self.stats, self.sync
-        wall0 = self._start_schedule()
-        seq = 0
+        wall0 = time.monotonic()
+        auto = self.sim.sync == "auto"
+        attached = False
         ticked = time.monotonic()
-        self.clock.publish(self.epoch, seq, rack.frames_sent, self._images(), lockstep=True)
+        if not auto:
+            self._tick()
         while not self._stop.is_set():
+            if self._requests:
+                self._serve_states()
+            if bool(sync.clients()) != attached:
+                attached = not attached
+                if attached:
+                    self._attach()
+                    ticked = time.monotonic()
+            if auto and not attached and not self._armed():
+                self._run_paced(lambda: sync.clients() or self._armed(), wall0)
+                continue
             rack.service(world.time)  # queries are answered at the current robot time
-            plan = sync.plan(seq, rack.frames_received)
+            plan = sync.plan(self._seq, rack.frames_received)
             if plan is None:
                 if rack.frames_received < sync.frames_sent():
                     rack.service(world.time, timeout=HOLD_WAIT)  # a client's frames are on their way
                     continue
-                if sync.stale(seq) and time.monotonic() - ticked > RETICK:
-                    self.clock.publish(self.epoch + world.time, seq, rack.frames_sent, self._images(), lockstep=True)
+                if sync.stale(self._seq) and time.monotonic() - ticked > RETICK:
+                    self._tick()
                     ticked = time.monotonic()
                 sync.wait(HOLD_WAIT)
                 continue
@@ -270,6 +426,7 @@ class SimBridge:
                 sync.wait(HOLD_WAIT)  # waits for a camera this robot does not have: only a timeout ends it
                 continue
             stopped = self._stop.is_set
+            frames0, images0 = rack.frames_sent, self._images()
             rack.hold()  # this advance's frames, sent as one burst before the tick (module docstring)
             while world.ms < target and not stopped():
                 world.step_ms(self._quiet_ms(target))
@@ -286,10 +443,11 @@ class SimBridge:
                 if frame:
                     break
             rack.flush()
-            seq += 1
-            self.clock.publish(self.epoch + world.time, seq, rack.frames_sent, self._images(), lockstep=True)
+            self._seq += 1
+            self._burst = (rack.frames_sent - frames0, self._images() - images0)
+            self._tick()
             ticked = time.monotonic()
-            stats.ticks, stats.robot_time, stats.wall_time = seq, world.time, time.monotonic() - wall0
+            stats.ticks, stats.robot_time, stats.wall_time = self._seq, world.time, time.monotonic() - wall0
         stats.wall_time = time.monotonic() - wall0
 
 

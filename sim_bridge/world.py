@@ -61,8 +61,9 @@ class SimConfig:
     timestep: float = 0.001
     realtime_factor: float | Literal["max"] = 1.0  # robot seconds per wall second; "max": unpaced (free only)
     # lockstep: robot time advances only while every learner client waits in it (the same seed gives
-    # the same run); free: the world runs on at `realtime_factor`, as hardware does.
-    sync: Literal["lockstep", "free"] = "free"
+    # the same run); free: the world runs on at `realtime_factor`, as hardware does; auto (`confsm sim`'s
+    # default): free while no lockstep client is attached, lockstep while one is.
+    sync: Literal["lockstep", "free", "auto"] = "free"
     epoch: float | None = None  # robot time at start, s since 1970; None: the wall time then
     clock_period_ms: int = 10  # free: how often the robot clock is published, robot time
     marker: MarkerSpec = field(default_factory=MarkerSpec)
@@ -239,6 +240,29 @@ class World(Closing):
             if steps:
                 mujoco.mj_step(self.model, self.data, steps)
         self._ms += n
+
+    def get_state(self) -> dict:
+        """Physics as plain values: MuJoCo's full integration state (positions, velocities, controls,
+        warm start: what makes the next steps bit-identical) and the world's ms."""
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        buf = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, buf, spec)
+        return {"ms": self._ms, "physics": buf.tobytes()}
+
+    def check_state(self, state: dict) -> None:
+        """ValueError unless `state` is a `get_state` of this model."""
+        size = len(state["physics"]) // 8
+        if len(state["physics"]) % 8 or size != mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_INTEGRATION):
+            raise ValueError(f"a physics state of {size} values for a {self.sim.model} model")
+        if not isinstance(state["ms"], int) or state["ms"] < 0:
+            raise ValueError(f"world ms {state['ms']!r}")
+
+    def set_state(self, state: dict) -> None:
+        """Bring back a `get_state` of the same model (ValueError otherwise)."""
+        self.check_state(state)
+        buf = np.frombuffer(state["physics"], dtype=np.float64)
+        mujoco.mj_setState(self.model, self.data, buf, mujoco.mjtState.mjSTATE_INTEGRATION)
+        self._ms = state["ms"]
 
     def render(self, camera: str, out: np.ndarray | None = None) -> np.ndarray:
         """The camera's current view, HxWx3 uint8: into `out` if given (C-contiguous), else a new array."""

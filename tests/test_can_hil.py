@@ -268,11 +268,30 @@ def test_card_server_process_prints_ready_and_exits_on_sigterm(tmp_path):
     try:
         assert proc.stdout.readline().strip() == "ready"
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(WAIT) == 0
+        assert proc.wait(WAIT) == 143  # 128 + SIGTERM: stopped, as every daemon says
     finally:
         if proc.poll() is None:
             proc.kill()
         proc.communicate(timeout=WAIT)
+
+
+def test_card_server_whose_rack_dies_exits_1_with_one_line(tmp_path):
+    """A failure injected into the cards' loop (a module of the test's) ends the card server in one line."""
+    (tmp_path / "inject.py").write_text(
+        "from drivers.can.rack import CardRack\n"
+        "def failing(self, now):\n"
+        "    raise OSError('injected: the CAN adapter went away')\n"
+        "CardRack.tick = failing\n"
+    )
+    code = "import sys, inject; from drivers.can.card_server import main; sys.exit(main(sys.argv[1:]))"
+    robot = write_robot(tmp_path, "unused")
+    cmd = [sys.executable, "-c", code, str(robot), "--set", f"can.bus.channel=srv-{uuid.uuid4().hex}"]
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{ROOT}"}
+    out = subprocess.run(cmd, stdin=subprocess.DEVNULL, capture_output=True, text=True, cwd=ROOT, env=env, timeout=60)
+    assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr
+    assert [ln for ln in out.stderr.splitlines() if "rack stopped" in ln] == [
+        "card_server: testbot: the card rack stopped: OSError('injected: the CAN adapter went away')"
+    ], out.stderr
 
 
 def test_card_server_rejects_an_unknown_part(tmp_path):

@@ -409,7 +409,7 @@ class TestZenoh(MotionControlContract):
         finally:
             if bus is not None:
                 bus.shutdown()
-            assert server.stop() == 0
+            assert server.stop() == 130  # SIGINT: stopped, as every daemon says
 
 
 UDP_SKIP = netns_unavailable()
@@ -437,7 +437,7 @@ class TestUdpMulticast(MotionControlContract):
         finally:
             if bus is not None:
                 bus.shutdown()
-            assert server.stop() == 0
+            assert server.stop() == 130  # SIGINT: stopped, as every daemon says
 
 
 def vcan0_missing() -> str | None:

@@ -88,7 +88,7 @@ def test_parse_arms():
     assert arms[0].overrides == ['tasks.reach.exploration.mode="passive"']
     assert "tasks.reach.exploration.give_up_after_clipped=2" in arms[1].overrides
     assert arms[2].overrides == [] and arms[2].experiment.name == "james_passive.yaml"
-    with pytest.raises(ValueError, match="not one of"):
+    with pytest.raises(ValueError, match="expected arm names"):
         parse_arms("passive,bogus", PLANAR)
     with pytest.raises(ValueError, match="twice"):
         parse_arms("passive,passive", PLANAR)

@@ -179,3 +179,37 @@ def test_a_factory_by_dotted_name_gets_the_config_and_path(tmp_path):
     import importlib
 
     assert importlib.import_module("tests.test_config")._Arms.closed  # the class compose loaded by name
+
+
+# ---------------------------------------------------------------- experiment: evaluators by name
+def test_evaluation_kinds_default_to_the_built_ins_and_take_names(tmp_path):
+    from confsm.config import load_experiment
+
+    p = write_experiment(tmp_path, "environment: planar")
+
+    def kinds(*over: str) -> list[str]:
+        return load_experiment(p, [f"tasks.reach.evaluation.{o}" for o in over]).tasks["reach"].evaluation.kinds()
+
+    assert kinds() == ["heldout"]
+    assert kinds("workspace_targets=5") == ["heldout", "workspace"]
+    assert kinds("kind=mypackage.evals:Spread") == ["mypackage.evals:Spread"]
+    assert kinds("kind=[heldout, 'mypackage.evals:Spread']") == ["heldout", "mypackage.evals:Spread"]
+    assert kinds("kind=[]") == []
+
+
+@pytest.mark.parametrize(
+    "kind, expected",
+    [
+        ("heldot", "kind': expected ['heldout', 'workspace'] or 'package.module:Class', got 'heldot'"),
+        ("[heldout, 'p.m:']", "kind': expected ['heldout', 'workspace'] or 'package.module:Class', got 'p.m:'"),
+        ("workspace", "workspace_targets': expected >= 1 for kind: workspace, got 0"),
+    ],
+)
+def test_a_bad_evaluation_kind_fails_at_load_in_one_line(tmp_path, kind, expected):
+    from confsm.config import load_experiment
+
+    p = write_experiment(tmp_path, "environment: planar")
+    with pytest.raises(ConfigError) as e:
+        load_experiment(p, [f"tasks.reach.evaluation.kind={kind}"])
+    msg = str(e.value)
+    assert msg.startswith(f"{p}: field 'tasks.reach.evaluation.") and expected in msg and "\n" not in msg

@@ -289,13 +289,17 @@ def test_settling_task_must_come_first():
 
 def test_heldouts_are_saved_as_they_are_built(tmp_path, head_setup):
     cfg, _, envs = head_setup
-    exp = tmp_path / "icub.yaml"
+    (tmp_path / "experiments").mkdir()
+    (tmp_path / "robots").symlink_to(ROOT / "configs/robots")  # the experiment's `robot: ../robots/icub.yaml`
+    exp = tmp_path / "experiments" / "icub.yaml"
     exp.write_text(ICUB.read_text())
     with pytest.raises(ValueError, match="no task"):
         build_heldouts(cfg, envs, tasks=["nope"])
     paths = write_heldouts(cfg, exp, envs, tasks=["fixation"])
-    assert paths == [tmp_path / "heldout" / "icub_fixation.npz"] and paths[0].exists()
-    assert not (tmp_path / "heldout" / "icub_reaching.npz").exists()
+    assert paths == [tmp_path / "experiments" / "heldout" / "icub_fixation.npz"] and paths[0].exists()
+    assert not (tmp_path / "experiments" / "heldout" / "icub_reaching.npz").exists()
+    # the set records the body it was built on (`foreign_heldout` reads it)
+    assert HeldOut.load(paths[0]).meta["built_on"] == {"robot": "icub", "simulator": "icub"}
 
 
 def test_summary_names_the_last_reaching_error_coverage_s_space_share_and_figures(tmp_path):

@@ -150,7 +150,7 @@ def test_confsm_learn_runs_james_against_a_real_robot_side_with_only_a_robot_yam
         assert learn.returncode == 0, (learn.stdout + learn.stderr)[-3000:]
     finally:
         if side is not None:
-            assert stop_process(side) == 0
+            assert stop_process(side) == 130  # SIGINT: a clean stop says so
         stop_process(cards)
     con = sqlite3.connect(out / "samples.sqlite")
     try:

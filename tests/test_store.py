@@ -21,6 +21,7 @@ from confsm.store import (
     latest_checkpoint,
     load_checkpoint,
     save_checkpoint,
+    step_differences,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -139,6 +140,8 @@ def test_checkpoint_round_trip_restores_weights_confidence_and_rng(tmp_path):
     a.explorer.given_up.add((4, 4))
     a.explorer.clipped_tries[(4, 4)] = 2
     a.explore_rng.random(5)
+    a.explorer.pursuit = (np.array([40.0, 30.0]), (1, 0), 2)  # pursuit_steps: a goal pursued into the next epoch
+    a.last_eta = 0.025
     folder = tmp_path / "ck"
     folder.mkdir()
     save_checkpoint(checkpoint_path(folder, 3), {"epoch": 3, "task": a.state_dict()})
@@ -151,9 +154,21 @@ def test_checkpoint_round_trip_restores_weights_confidence_and_rng(tmp_path):
     np.testing.assert_array_equal(a.models.control(s, ds), b.models.control(s, ds))
     assert b.control.values[1, 2] == 0.7 and b.control_global.value == 0.3
     assert b.explorer.given_up == {(4, 4)} and b.explorer.clipped_tries == {(4, 4): 2}
+    goal, cell, left = b.explorer.pursuit
+    assert goal.tolist() == [40.0, 30.0] and cell == (1, 0) and left == 2 and b.last_eta == 0.025
     assert a.explore_rng.random() == b.explore_rng.random()
     assert a.train_rng.random() == b.train_rng.random()
     assert b.explorer.rng is b.explore_rng  # the explorer draws from the restored generator
+
+
+def test_step_differences_name_the_fields_that_differ_as_stored_the_robot_aside(tmp_path):
+    with SampleStore(tmp_path / "s.sqlite") as store:
+        store.add(record(0))
+        (back,) = store.records()
+    taken = dataclasses.replace(record(0), robot="another-instance")
+    assert step_differences(taken, back) == []  # a value read back equals the one stored
+    moved = dataclasses.replace(taken, s_next=taken.s_next + 1e-12, time=0.5, valid=False)
+    assert step_differences(moved, back) == ["time", "s_next", "valid"]
 
 
 @pytest.mark.parametrize(

@@ -8,6 +8,11 @@ In one invocation, with the same experiment and seed:
 (b) the same through `environment: direct` (the MuJoCo world in process: no bus, no camera transport);
 (c) the learner alone: a fresh learner with the same seed trains, epoch by epoch, on the samples (a)
     stored (L iterations on all samples up to that epoch), no robot.
+With `--pair`, also as a user runs them, each a fresh process: (e) `confsm run` embedded, and (d) the
+README's two daemons, `confsm sim ROBOT --set can.bus.interface=zenoh` started beside
+`confsm learn EXPERIMENT --set robot.can.bus.interface=zenoh` (wall time from both starts to the
+learner's exit, the simulator's start-up included), with the daemon pair / embedded ratio and whether
+the two stored the same samples.
 Prints wall seconds per phase (exploration, learning, evaluation: the explore_s / learn_s / eval_s of
 each run's metrics.jsonl, summed over epochs), the robot time the exploration commanded (steps x dt)
 over its wall time, and the HAL/direct ratios. Default: the README's main job
@@ -22,6 +27,9 @@ import contextlib
 import io
 import json
 import os
+import signal
+import sqlite3
+import subprocess
 import sys
 import tempfile
 import time
@@ -52,6 +60,57 @@ def run_confsm(exp: Path, out: Path, sets: list[str]) -> tuple[dict, float]:
         raise SystemExit(f"bench_run: confsm {' '.join(argv)} exited {rc}")
     lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     return {p: sum(m[p] for m in lines) for p in PHASES}, wall
+
+
+def confsm_process(args: list[str], log: Path) -> subprocess.Popen:
+    env = {**os.environ, "MUJOCO_GL": "egl"}
+    with log.open("w") as f:
+        return subprocess.Popen([sys.executable, "-m", "confsm.cli", *args], cwd=ROOT, env=env, stdout=f, stderr=f)
+
+
+def finished(proc: subprocess.Popen, log: Path) -> None:
+    if proc.wait() != 0:
+        raise SystemExit(f"bench_run: {' '.join(proc.args)} exited {proc.returncode}; see {log}")
+
+
+def embedded_process(exp: Path, out: Path, sets: list[str]) -> float:
+    """`confsm run` as a fresh process (imports and start-up included); its wall seconds."""
+    log = out.with_suffix(".log")
+    t0 = time.perf_counter()
+    finished(confsm_process(["run", str(exp), "--out", str(out), *[f"--set={s}" for s in sets]], log), log)
+    return time.perf_counter() - t0
+
+
+def daemon_pair(exp: Path, robot: Path, out: Path, sets: list[str]) -> float:
+    """The README's two daemons, started together, on a channel and port of their own; wall seconds from
+    the starts to the learner's exit."""
+    from drivers.zenoh_session import free_tcp_endpoint
+
+    own = ["can.bus.interface=zenoh", f"can.bus.channel=bench-{os.getpid()}", f"zenoh.listen=[{free_tcp_endpoint()}]"]
+    t0 = time.perf_counter()
+    sim = confsm_process(["sim", str(robot), *[f"--set={o}" for o in own]], out.with_suffix(".sim.log"))
+    try:
+        learn = ["learn", str(exp), "--out", str(out), *[f"--set={s}" for s in sets]]
+        log = out.with_suffix(".log")
+        finished(confsm_process([*learn, *[f"--set=robot.{o}" for o in own]], log), log)
+        wall = time.perf_counter() - t0
+    finally:
+        sim.send_signal(signal.SIGINT)
+        sim.wait()
+    return wall
+
+
+def stored(run: Path) -> list[tuple]:
+    """A run's samples but the robot instance, time from its first step (each simulator has its own epoch)."""
+    con = sqlite3.connect(f"file:{run / 'samples.sqlite'}?mode=ro", uri=True)
+    try:
+        cols = [r[1] for r in con.execute("PRAGMA table_info(samples)") if r[1] not in ("id", "robot")]
+        rows = con.execute(f"SELECT {', '.join(cols)} FROM samples ORDER BY task, epoch, step").fetchall()
+    finally:
+        con.close()
+    t = cols.index("time")
+    t0 = min((r[t] for r in rows), default=0.0)
+    return [(*r[:t], round(r[t] - t0, 6), *r[t + 1 :]) for r in rows]
 
 
 def learner_alone(exp_path: Path, sets: list[str], run_dir: Path) -> dict:
@@ -97,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--iterations", type=int, help="L (default: the experiment's)")
     ap.add_argument("--out", help="folder for the run folders (default: a temporary one)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="more experiment overrides")
+    ap.add_argument("--pair", action="store_true", help="also (e) confsm run and (d) the daemon pair, as processes")
     args = ap.parse_args(argv)
     exp_path = Path(args.experiment)
     sets = list(args.set)
@@ -139,6 +199,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     lr = rows["learner"]["learn_s"]
     print(f"learning, HAL run / learner alone: {rows['hal']['learn_s'] / lr:.2f}x" if lr > 0 else "")
+    if args.pair:
+        wall_emb = embedded_process(exp_path, base / "embedded", sets)
+        wall_pair = daemon_pair(exp_path, (exp_path.parent / exp.robot).resolve(), base / "pair", sets)
+        same = stored(base / "pair") == stored(base / "embedded")
+        print(f"(e) confsm run, a process: {wall_emb:.2f} s; (d) confsm sim + confsm learn: {wall_pair:.2f} s")
+        print(f"daemon pair / embedded: {wall_pair / wall_emb:.2f}x; the same samples: {'yes' if same else 'NO'}")
     return 0
 
 

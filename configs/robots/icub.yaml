@@ -37,7 +37,8 @@ sim:
   timestep: 0.001
   realtime_factor: 1.0
   # free: paced at realtime_factor, as hardware; lockstep: robot time advances only while the
-  # learner waits (the same seed gives the same run). Unset: lockstep embedded, free as a daemon.
+  # learner waits (the same seed gives the same run); auto: free while no learner is attached, lockstep
+  # while one is. Unset: lockstep embedded, auto for `confsm sim`, free for `python -m sim_bridge.daemon`.
   # sync: lockstep
   epoch: null  # robot time at start, s since 1970 (null: the wall time then)
   clock_period_ms: 10

@@ -10,7 +10,7 @@ from __future__ import annotations
 import copy
 import time
 from collections.abc import Callable, Iterable
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import can
 from can.interfaces.virtual import VirtualBus
@@ -70,10 +70,24 @@ def send_all(bus: can.BusABC, msgs: Iterable[can.Message]) -> None:
         bus.send(msg)
 
 
+@runtime_checkable
+class BurstReceiver(Protocol):
+    """A bus that declares the fast paths of its receive queue (this project's `ZenohBus`): a cheap look at
+    whether a frame waits, and the frames waiting taken at once by its single receiver."""
+
+    filters: Any
+
+    def rx_empty(self) -> bool: ...
+
+    def take_waiting(self, n: int) -> list[can.Message]: ...
+
+
 def rx_empty(bus: can.BusABC) -> Callable[[], bool] | None:
     """A cheap "nothing received yet" test for a bus whose receive queue can be looked at without taking
-    a frame (python-can's `virtual`), or None (then only `recv` can tell). A False answer means "call
-    `recv`": filters and the rest of `recv` still apply."""
+    a frame (a `BurstReceiver`, python-can's `virtual`), or None (then only `recv` can tell). A False answer
+    means "call `recv`": filters and the rest of `recv` still apply."""
+    if isinstance(bus, BurstReceiver):
+        return bus.rx_empty
     q = getattr(bus, "queue", None) if type(bus) is VirtualBus else None
     if q is None or not hasattr(q, "queue"):
         return None
@@ -85,7 +99,9 @@ def waiting_frames(bus: can.BusABC) -> Callable[[int], list[can.Message]] | None
     """For python-can's `virtual` bus (exactly: not a subclass) with no filters set, a function that takes
     up to `n` of the frames waiting in its receive queue without blocking: what `n` calls of `recv(0)` give,
     for a single receiver (one `can.Notifier`) draining a burst at a fraction of the cost. None for other
-    buses."""
+    buses. A `BurstReceiver` with no filters set offers its own."""
+    if isinstance(bus, BurstReceiver):
+        return None if bus.filters else bus.take_waiting
     if type(bus) is not VirtualBus or bus.filters:
         return None
     frames = bus.queue.queue  # queue.Queue's deque (unbounded): popleft is atomic, senders append

@@ -67,6 +67,11 @@ def _sat(x: float, bounds: tuple[int, int]) -> int:
     return int(_clamp(round(x), *bounds))
 
 
+# What changes while an axis runs (`_Axis.get_state`): a simulator's snapshot brings it back exactly.
+_AXIS_STATE = ("lo", "hi", "mode", "faults", "ref", "target", "speed", "moving", "t0", "duration")
+_AXIS_STATE += ("coef", "vel", "vel_target", "acc", "last_now", "meas_speed", "sample")
+
+
 class _Axis:
     """One channel's firmware state, in encoder ticks."""
 
@@ -94,6 +99,17 @@ class _Axis:
         self.last_now: float | None = None
         self.meas_speed = 0.0  # ticks/s, from the 5 ms encoder samples
         self.sample: tuple[float, float] | None = None  # (time, ticks) of the last 5 ms sample
+
+    def get_state(self) -> dict:
+        """The axis's firmware state as plain values (not its configuration or backend)."""
+        return {k: getattr(self, k) for k in _AXIS_STATE}
+
+    def set_state(self, state: dict) -> None:
+        for k in _AXIS_STATE:
+            setattr(self, k, state[k])
+        self.mode = p.ControlMode(self.mode)
+        self.coef = tuple(self.coef)
+        self.sample = tuple(self.sample) if self.sample is not None else None
 
     def encoder(self) -> int:
         return _sat(self.backend.read_position() * self.tpd, _INT32)
@@ -436,6 +452,38 @@ class MotorCard:
         )
 
     # ------------------------------------------------------------ hooks for the rack and for tests
+
+    def get_state(self) -> dict:
+        """The board's firmware state as plain values (msgpack-able): a simulator's snapshot."""
+        return {
+            "address": self.address,
+            "axes": {ch: ax.get_state() for ch, ax in self.axes.items()},
+            "policy": self.policy,
+            "can_status": self.can_status,
+            "tx_errors": self.tx_errors,
+            "rx_errors": self.rx_errors,
+            "errors": dict(self.errors),
+            "guards": dict(self.guards),
+            "ignored": dict(self.ignored),
+            "status_dirty": self._status_dirty,
+            "next_position": self._next_position,
+            "next_status": self._next_status,
+        }
+
+    def set_state(self, state: dict) -> None:
+        """Bring back a `get_state` of this board (same address and channels; ValueError otherwise)."""
+        axes = {int(ch): a for ch, a in state["axes"].items()}
+        if state["address"] != self.address or axes.keys() != self.axes.keys():
+            raise ValueError(f"a state of board {state['address']} channels {sorted(axes)} for board {self.address}")
+        for ch, ax in self.axes.items():
+            ax.set_state(axes[ch])
+        self.policy, self.can_status = state["policy"], state["can_status"]
+        self.tx_errors, self.rx_errors = state["tx_errors"], state["rx_errors"]
+        self.errors = collections.Counter(state["errors"])
+        self.guards = collections.Counter(state["guards"])
+        self.ignored = collections.Counter(state["ignored"])
+        self._status_dirty = state["status_dirty"]
+        self._next_position, self._next_status = state["next_position"], state["next_status"]
 
     def note_tx_error(self) -> None:
         """A frame this board emitted could not be sent (the rack calls this)."""

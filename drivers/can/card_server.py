@@ -126,8 +126,12 @@ def main(argv: list[str] | None = None) -> int:
     stop = stop_on_signals()
     boards = ", ".join(str(c.address) for c in cards)
     print(f"card_server: {cfg.name}: boards {boards} on {cfg.can.bus}", file=sys.stderr)
-    serve(cfg.can.bus, cards, stop, commands=sys.stdin, ready=lambda: print("ready", flush=True))
-    return 0
+    try:
+        serve(cfg.can.bus, cards, stop, commands=sys.stdin, ready=lambda: print("ready", flush=True))
+    except Exception as e:  # the bus went away or a backend failed: one line, and the boards are gone
+        print(f"card_server: {cfg.name}: the card rack stopped: {e!r}", file=sys.stderr, flush=True)
+        return 1
+    return 128 + stop.signum if stop.signum else 0
 
 
 if __name__ == "__main__":

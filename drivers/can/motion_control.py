@@ -161,7 +161,7 @@ class _BusListener(can.Listener):
         # notifier's thread touches `_uncounted`.
         self._waiting = waiting_frames(bus)
         self._rx_empty = rx_empty(bus)
-        self._uncounted = 0
+        self._uncounted: list[float] = []  # stamps of the boards' frames taken but not yet counted
         self.notifier = can.Notifier(bus, [], timeout=0.05)
         self.notifier.add_listener(self)  # once `notifier` is set: on_error uses it
 
@@ -200,19 +200,17 @@ class _BusListener(can.Listener):
                 listener(chunk)
             except Exception:  # one part's bug must not deafen the others
                 log.exception("CAN listener failed on %d frame(s) from %s", len(chunk), chunk[0])
-        boards = 0
+        uncounted = self._uncounted
         for m in chunk:
             aid = m.arbitration_id
             if (  # p.from_board(m), inlined: every received frame passes here
                 not (m.is_extended_id or m.is_error_frame) and 0 <= aid <= p.MAX_ID and (aid >> 4) & 0xF != p.HOST
             ):
-                boards += 1
-        if boards:
-            self._uncounted += boards
-            if self._rx_empty is None or self._uncounted >= MAX_UNCOUNTED or self._rx_empty():
-                n, self._uncounted = self._uncounted, 0
-                for clock in self.clocks:
-                    clock.count(received=n)
+                uncounted.append(m.timestamp)
+        if uncounted and (self._rx_empty is None or len(uncounted) >= MAX_UNCOUNTED or self._rx_empty()):
+            self._uncounted = []
+            for clock in self.clocks:
+                clock.count(received=uncounted)
 
     def on_error(self, exc: Exception) -> None:
         """The bus was shut down under us: stop receiving (the next attach on this bus starts afresh)."""

@@ -151,6 +151,32 @@ class CardRack:
                     out.extend((card, m) for m in card.handle(msg, now))
         return out
 
+    def get_state(self) -> dict:
+        """The cards' firmware state and the rack's schedule (not its frame counters, which a lockstep
+        world's clients count on and which only grow), as plain values."""
+        return {
+            "epoch": self.epoch,
+            "cards": [c.get_state() for c in self.cards],
+            "quiet": list(self._quiet),
+            "touched": sorted(self._touched),
+        }
+
+    def check_state(self, state: dict) -> None:
+        """ValueError unless `state` is a `get_state` of a rack of the same boards and channels."""
+        boards = [(c["address"], sorted(int(ch) for ch in c["axes"])) for c in state["cards"]]
+        ours = [(c.address, sorted(c.axes)) for c in self.cards]
+        if boards != ours:
+            raise ValueError(f"a state of boards {boards}, this rack has {ours}")
+
+    def set_state(self, state: dict) -> None:
+        """Bring back a `get_state` of a rack of the same boards (ValueError otherwise)."""
+        self.check_state(state)
+        for card, cs in zip(self.cards, state["cards"], strict=True):
+            card.set_state(cs)
+        self.epoch = state["epoch"]
+        self._quiet = list(state["quiet"])
+        self._touched = set(state["touched"])
+
     def hold(self) -> None:
         """Keep the frames the cards emit (stamped when emitted) until `flush`: a lockstep world advancing
         while every client waits hands them over in one burst, as they would have arrived by then."""

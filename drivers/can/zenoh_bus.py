@@ -35,11 +35,11 @@ A bus without the credentials that the others demand cannot join them: it fails 
 from __future__ import annotations
 
 import atexit
+import collections
 import contextlib
 import dataclasses
 import json
 import os
-import queue
 import struct
 import threading
 import time
@@ -225,7 +225,9 @@ class ZenohBus(can.BusABC):
         self.receive_own_messages = receive_own_messages
         self.preserve_timestamps = preserve_timestamps
         self._can_protocol = can.CanProtocol.CAN_FD
-        self._rx: queue.SimpleQueue[can.Message] = queue.SimpleQueue()
+        # Received frames: a deque its one receiver may also drain a burst at a time (`take_waiting`).
+        self._rx: collections.deque[can.Message] = collections.deque()
+        self._rx_ready = threading.Condition(threading.Lock())
         self._rx_limit = rx_queue_size
         self._sender = int.from_bytes(os.urandom(4), "little")
         self._seq = 0
@@ -385,21 +387,40 @@ class ZenohBus(can.BusABC):
         if expected is not None and seq != expected:
             self.frames_lost += (seq - expected) % (1 << 32)
         self._expected[sender] = (seq + len(msgs)) % (1 << 32)
-        for msg in msgs:
-            self._enqueue(msg)
+        self._enqueue(msgs)
 
-    def _enqueue(self, msg: can.Message) -> None:
-        if self._rx_limit and self._rx.qsize() >= self._rx_limit:
-            with contextlib.suppress(queue.Empty):
-                self._rx.get_nowait()
-                self.rx_overruns += 1
-        self._rx.put(msg)
+    def _enqueue(self, msgs: list[can.Message]) -> None:
+        """Queue a sample's frames at once; past `rx_queue_size` the oldest go (counted in `rx_overruns`)."""
+        with self._rx_ready:
+            rx = self._rx
+            rx.extend(msgs)
+            if self._rx_limit:
+                for _ in range(len(rx) - self._rx_limit):
+                    rx.popleft()
+                    self.rx_overruns += 1
+            self._rx_ready.notify()
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        try:
-            return self._rx.get(timeout=timeout), False
-        except queue.Empty:
-            return None, False
+        rx = self._rx
+        with contextlib.suppress(IndexError):  # the common case under load: a frame is waiting
+            return rx.popleft(), False
+        with self._rx_ready:
+            if not self._rx_ready.wait_for(lambda: rx, timeout):
+                return None, False
+            return rx.popleft(), False
+
+    def rx_empty(self) -> bool:
+        """Whether no frame waits (`drivers.can.bus.BurstReceiver`)."""
+        return not self._rx
+
+    def take_waiting(self, n: int) -> list[can.Message]:
+        """Up to `n` of the frames waiting, without blocking: what `n` calls of `recv(0)` give a single
+        receiver with no filters set (`drivers.can.bus.BurstReceiver`)."""
+        rx, out = self._rx, []
+        with contextlib.suppress(IndexError):
+            for _ in range(min(n, len(rx))):
+                out.append(rx.popleft())
+        return out
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Publish one frame, express. BLOCK congestion control: waits while the network is congested."""
@@ -426,8 +447,7 @@ class ZenohBus(can.BusABC):
                 self._seq = (self._seq + len(chunk)) % (1 << 32)
                 self._sent_any = True
         if self.receive_own_messages:
-            for m, t in stamped:
-                self._enqueue(_copy(m, t, self.channel))
+            self._enqueue([_copy(m, t, self.channel) for m, t in stamped])
 
     def _drain(self) -> None:
         """Wait until every other bus has taken in what this one sent (or `drain_timeout` passes).
