@@ -294,7 +294,7 @@ class CameraSubscriber(Closing):
         if clock is not None:
             clock.track(cameras=True)
         self._cond = threading.Condition(threading.Lock())
-        self._pending: zenoh.ZBytes | None = None  # newest payload, not decoded yet
+        self._pending: zenoh.ZBytes | bytes | None = None  # newest payload, not decoded yet
         self._frame: Frame | None = None  # newest decoded frame
         self._waiting = 0  # threads in `frame_after`'s wait: notify only then (notify_all is not free)
         self._demand = threading.Lock()  # on_demand: guards `_users` and declaring/undeclaring `_sub`
@@ -311,7 +311,9 @@ class CameraSubscriber(Closing):
         return self._session.declare_subscriber(image_key(self.robot, self.name), on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        payload = sample.payload
+        # With a clock the frame's stamp is counted on arrival (the lockstep barrier): copy the payload here,
+        # once (ZBytes has no buffer view), so that the header can be read and the decode copies nothing more.
+        payload = sample.payload.to_bytes() if self._clock is not None else sample.payload
         if len(payload) < HEADER_SIZE:
             self._arrived(error=f"short payload: {len(payload)} bytes, header alone is {HEADER_SIZE}")
         else:
@@ -331,7 +333,9 @@ class CameraSubscriber(Closing):
                 self.callback_errors += 1
             log.exception("%s: on_frame raised on frame %d", image_key(self.robot, self.name), frame.seq)
 
-    def _arrived(self, pending: zenoh.ZBytes | None = None, frame: Frame | None = None, error: object = None) -> bool:
+    def _arrived(
+        self, pending: zenoh.ZBytes | bytes | None = None, frame: Frame | None = None, error: object = None
+    ) -> bool:
         """Count a payload that arrived: skip it if malformed (`error`), reject a decoded `frame` that fails
         the checks, else keep it as the newest (the undecoded `pending`, or `frame`), wake `frame_after`'s
         waiters and count the image on the clock. True if it was kept."""
@@ -350,7 +354,7 @@ class CameraSubscriber(Closing):
             if self._waiting:
                 self._cond.notify_all()
         if self._clock is not None:  # the lockstep barrier counts frames by their capture stamp
-            stamp = frame.stamp if frame is not None else _HEADER.unpack_from(pending.to_bytes())[5]
+            stamp = frame.stamp if frame is not None else _HEADER.unpack_from(pending)[5]
             self._clock.count(images=(stamp,))
         return True
 
@@ -377,7 +381,8 @@ class CameraSubscriber(Closing):
     def _newest(self) -> Frame | None:
         """Decode the pending payload if any; called with the condition held."""
         if self._pending is not None:
-            data = self._pending.to_bytes()  # the one copy on this side (ZBytes has no buffer view); pixels view it
+            data = self._pending  # the one copy on this side (ZBytes has no buffer view); pixels view it
+            data = data if isinstance(data, bytes) else data.to_bytes()
             self._pending = None
             try:
                 frame = decode_frame(data)
