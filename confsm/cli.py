@@ -7,7 +7,7 @@
 - `confsm learn EXPERIMENT.yaml`: the learner as a daemon against a robot already up (a `confsm sim`
   daemon or a real robot), over the transports its robot config names.
 - `confsm record ROBOT.yaml --out FILE.mcap`, `confsm replay FILE.mcap`: MCAP recordings of a robot
-  (`confsm/record.py`); `confsm view ROBOT.yaml`: a live Rerun view (`confsm/view.py`).
+  (`confsm/robot_tools/record.py`); `confsm view ROBOT.yaml`: a live Rerun view (`confsm/robot_tools/view.py`).
 
 Exit status: 0 done; 2 a config or run-folder error, a missing file or a missing extra (one line naming
 the file and the field, or the extra to install; nothing started); 3 the robot side is gone
@@ -33,7 +33,6 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from confsm import progress
 from confsm.compose import (
     check_host,
     find_heldouts,
@@ -44,8 +43,9 @@ from confsm.compose import (
     robot_dict,
     start_robot_side,
 )
-from confsm.robot_watch import EXIT_ROBOT_LOST, RobotLost
-from confsm.run_folder import RunFolderError
+from confsm.run import progress
+from confsm.run.folder import RunFolderError
+from confsm.run.robot_watch import EXIT_ROBOT_LOST, RobotLost
 from drivers.can.bus import BusOpenError
 from drivers.config import ConfigError
 from drivers.extras import extra_for
@@ -58,7 +58,7 @@ if TYPE_CHECKING:
     import zenoh
 
     from confsm.config import ExperimentConfig
-    from confsm.record import McapLog
+    from confsm.robot_tools.record import McapLog
     from drivers.liveliness import LivelinessWatcher
 
 log = logging.getLogger("confsm")
@@ -164,7 +164,7 @@ def standalone(exp: ExperimentConfig, exp_path: Path, robot: RobotConfig | None)
     override applied there) and the held-out sets are named by absolute path."""
     import dataclasses
 
-    from confsm.heldout import heldout_path
+    from confsm.evaluation.heldout import heldout_path
 
     tasks = {}
     for name, task in exp.tasks.items():
@@ -188,7 +188,7 @@ def same_config(path: Path, cfg: ExperimentConfig) -> bool:
     """Whether the run folder's config.yaml is `cfg` but for what a resume may change (`epochs`, ...)."""
     import yaml
 
-    from confsm.run_folder import same_run
+    from confsm.run.folder import same_run
     from drivers import config as _config
 
     return same_run(yaml.safe_load(path.read_text())) == same_run(_config.to_dict(cfg))
@@ -202,8 +202,8 @@ def run_learner(args: argparse.Namespace, embedded: bool) -> int:
     print(f"confsm: {exp.name}: starting the {what}, run folder {out}", file=sys.stderr, flush=True)
     if args.resume and not out.exists():
         raise ConfigError(str(out), "--out", "an existing run folder to resume", str(out))
-    from confsm.metrics import make_evaluators
-    from confsm.run_folder import CONFIG, STORE, saved_world
+    from confsm.evaluation.metrics import make_evaluators
+    from confsm.run.folder import CONFIG, STORE, saved_world
 
     robot = resolve_robot(exp, exp_path, robot_over, embedded)
     kept = standalone(exp, exp_path, robot)
@@ -228,13 +228,13 @@ def run_learner(args: argparse.Namespace, embedded: bool) -> int:
                 if args.record:
                     _start_record(args.record, robot, stack, out / STORE)
                 if args.view:
-                    from confsm.view import RunView, close_stream, confidence_grids, open_stream
+                    from confsm.robot_tools.view import RunView, close_stream, confidence_grids, open_stream
 
                     rec = open_stream(f"confsm-{exp.name}", args.view_save)
                     stack.callback(close_stream, rec)
                     view = RunView(rec, out / STORE, confidence_grids(exp)).start()
                     stack.callback(view.close)
-                from confsm.experiment import run_experiment  # torch: seconds, after the robot was found
+                from confsm.run.experiment import run_experiment  # torch: seconds, after the robot was found
 
                 watch = getattr(envs, "watch", None)
                 world = getattr(envs, "world", None)
@@ -248,7 +248,7 @@ def run_learner(args: argparse.Namespace, embedded: bool) -> int:
             if exp.on_robot_lost == "exit" or not e.said:
                 return EXIT_ROBOT_LOST
             resume = (out / STORE).exists()  # every step taken is in the store: go on from it
-    from confsm.metrics import summary_lines
+    from confsm.evaluation.metrics import summary_lines
 
     for line in summary_lines(exp, out):
         print(line, flush=True)
@@ -259,7 +259,7 @@ def run_learner(args: argparse.Namespace, embedded: bool) -> int:
 def _start_record(path: str, robot: RobotConfig | None, stack: contextlib.ExitStack, store_path: Path) -> None:
     """A run's recording: the CAN frames and joint angles on the robot's bus while it runs (none for the
     planar arm), then the learner's steps from the store, also when the run fails."""
-    from confsm.record import McapLog, RobotRecorder, robot_metadata
+    from confsm.robot_tools.record import McapLog, RobotRecorder, robot_metadata
     from drivers.can.bus import make_bus
 
     out = McapLog(path, robot_metadata(robot) if robot is not None else None)
@@ -271,8 +271,8 @@ def _start_record(path: str, robot: RobotConfig | None, stack: contextlib.ExitSt
 
 
 def _finish_record(out: McapLog, store_path: Path) -> None:
-    from confsm.record import write_steps
-    from confsm.store import SampleStore
+    from confsm.robot_tools.record import write_steps
+    from confsm.run.store import SampleStore
 
     try:
         if store_path.exists():
@@ -289,7 +289,7 @@ def stopped_at(out: Path) -> str:
     last checkpoint (read without torch: a signal may come before the learner imported it)."""
     import sqlite3
 
-    from confsm.run_folder import CHECKPOINT_GLOB, CHECKPOINTS, STORE
+    from confsm.run.folder import CHECKPOINT_GLOB, CHECKPOINTS, STORE
 
     if not out.exists():
         return f"confsm: interrupted before the run folder {out} was made; nothing to resume"
@@ -328,8 +328,8 @@ def _counts(counts: dict[str, int]) -> str:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from confsm.record import NothingReceived, record_robot
-    from confsm.vision import MarkerConfig
+    from confsm.envs.vision import MarkerConfig
+    from confsm.robot_tools.record import NothingReceived, record_robot
     from drivers.can.bus import make_bus
     from drivers.zenoh_session import open_session
 
@@ -365,7 +365,7 @@ def cmd_record(args: argparse.Namespace) -> int:
 def cmd_replay(args: argparse.Namespace) -> int:
     from mcap.exceptions import McapError
 
-    from confsm.record import read_robot_config, replay
+    from confsm.robot_tools.record import read_robot_config, replay
     from drivers import config as _config
     from drivers.can.bus import make_bus
     from drivers.zenoh_session import open_session
@@ -404,7 +404,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from confsm.view import RobotView, close_stream, open_stream
+    from confsm.robot_tools.view import RobotView, close_stream, open_stream
     from drivers.can.bus import make_bus
     from drivers.zenoh_session import open_session
 
@@ -430,7 +430,7 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 
 def cmd_heldout(args: argparse.Namespace) -> int:
-    from confsm.heldout import write_heldouts
+    from confsm.evaluation.heldout import write_heldouts
 
     exp_path, exp, robot_over = load_experiment_args(args)
     with contextlib.ExitStack() as stack:
@@ -509,8 +509,8 @@ def build_parser(full: bool = True) -> argparse.ArgumentParser:
     h.set_defaults(func=cmd_heldout)
 
     for name, module, text in (
-        ("report", "confsm.report", "write a run's figures (PNG) and report.md"),
-        ("compare", "confsm.compare", "run experiment arms over seeds and compare them"),
+        ("report", "confsm.evaluation.report", "write a run's figures (PNG) and report.md"),
+        ("compare", "confsm.evaluation.compare", "run experiment arms over seeds and compare them"),
     ):
         c = sub.add_parser(name, help=text)
         if full:  # their modules import torch, matplotlib and scipy (seconds): only when they may run

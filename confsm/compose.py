@@ -24,8 +24,8 @@ from confsm.config import (
     environment_entry_points,
     load_experiment,
 )
-from confsm.env import CAPABILITIES, Environment, FreeThreads, TaskThreads, declared
-from confsm.robot_watch import RobotWatch
+from confsm.core.env import CAPABILITIES, Environment, FreeThreads, TaskThreads, declared
+from confsm.run.robot_watch import RobotWatch
 from drivers.clock import Clock
 from drivers.config import ConfigError
 from drivers.robot import RobotConfig, load_object, load_robot
@@ -130,7 +130,7 @@ def find_heldouts(exp: ExperimentConfig, exp_path: Path, robot: RobotConfig | No
     never built, and on a robot none for a task whose set was built on another body (`foreign_heldout`: a
     real robot evaluates on a set of its own or on none). `robot`: the robot config the run resolved (with
     `--set robot.*`), else the experiment's."""
-    from confsm.heldout import foreign_heldout, heldout_path, load_heldouts
+    from confsm.evaluation.heldout import foreign_heldout, heldout_path, load_heldouts
 
     try:
         sets = load_heldouts(exp, exp_path)
@@ -174,16 +174,16 @@ def open_environments(
     `threads` attribute, if any, is the `TaskThreads` (else `FreeThreads`). What the tasks' options and
     evaluators need of their environments is checked before anything moves (`check_environments`; for the
     HAL, whose capabilities are its class's, before the robot side starts or a board goes to position mode).
-    `world_state` (a resume's, `confsm.run_folder.saved_world`) is loaded into a robot's world before the
+    `world_state` (a resume's, `confsm.run.folder.saved_world`) is loaded into a robot's world before the
     learner connects to it (`open_robot`).
     """
     if exp.environment == "robot":
-        from confsm.hal_env import HalEnvironment
+        from confsm.envs.hal import HalEnvironment
 
         check_capabilities(exp, exp_path, lambda _: declared(HalEnvironment))
         return open_robot(resolve_robot(exp, exp_path, robot_over, embedded), exp, embedded, stack, world_state)
     if exp.environment == "planar":
-        from confsm.planar import make_planar_envs
+        from confsm.envs.planar import make_planar_envs
 
         envs, threads = make_planar_envs(exp), FreeThreads()
     else:
@@ -218,7 +218,7 @@ def open_factory(
 
 
 def check_environments(exp: ExperimentConfig, exp_path: Path, envs: Mapping[str, Any]) -> None:
-    """Each task's environment is a `confsm.env.Environment` (else a ConfigError naming the experiment file,
+    """Each task's environment is a `confsm.core.env.Environment` (else a ConfigError naming the experiment file,
     `environment` and the members it lacks) with the capabilities its task needs (`check_capabilities`)."""
     for name in exp.tasks:
         env = envs[name]
@@ -228,8 +228,8 @@ def check_environments(exp: ExperimentConfig, exp_path: Path, envs: Mapping[str,
             raise ConfigError(
                 str(exp_path),
                 "environment",
-                f"a factory giving task {name} a confsm.env.Environment ({type(env).__name__} has no {lacks}: "
-                "subclass confsm.env.Environment)",
+                f"a factory giving task {name} a confsm.core.env.Environment ({type(env).__name__} has no {lacks}: "
+                "subclass confsm.core.env.Environment)",
                 exp.environment,
             )
     check_capabilities(exp, exp_path, lambda name: declared(envs[name]))
@@ -238,11 +238,11 @@ def check_environments(exp: ExperimentConfig, exp_path: Path, envs: Mapping[str,
 def check_capabilities(
     exp: ExperimentConfig, exp_path: Path, declared_by: Callable[[str], tuple[str, frozenset[str]]]
 ) -> None:
-    """Each task's environment, which `declared_by(task)` names with its capabilities (`confsm.env.declared`),
+    """Each task's environment, which `declared_by(task)` names with its capabilities (`confsm.core.env.declared`),
     offers what the task's options (`TaskConfig.needed_capabilities`) and evaluators
-    (`confsm.metrics.check_evaluators`) need; else a ConfigError naming the experiment file, the option and
+    (`confsm.evaluation.metrics.check_evaluators`) need; else a ConfigError naming the experiment file, the option and
     the capability the environment lacks."""
-    from confsm.metrics import check_evaluators
+    from confsm.evaluation.metrics import check_evaluators
 
     for name, task in exp.tasks.items():
         for field, (value, capability) in task.needed_capabilities().items():
@@ -334,8 +334,8 @@ def open_robot(
     first tick), configure (a MotionControl per part the tasks use, boards discovered), activate (position
     mode); a simulator and a real robot (`drivers.real:RealRobot`, or cards and cameras already up) alike.
     """
-    from confsm.hal_env import HalRobot
-    from confsm.resume import SimWorld
+    from confsm.envs.hal import HalRobot
+    from confsm.run.resume import SimWorld
     from drivers.robot_client import ClientTimeouts, RobotClient
 
     # Embedded, both sides share one in-process session that opens no socket (so parallel runs never collide).
@@ -343,7 +343,7 @@ def open_robot(
     session = open_session(zenoh_cfg)
     stack.callback(session.close)
     # The robot side's token, watched from before it is up: a learner without a robot says so within
-    # seconds, and one whose robot vanishes says so at once (`confsm.robot_watch`).
+    # seconds, and one whose robot vanishes says so at once (`confsm.run.robot_watch`).
     then = {
         "exit": "exiting (on_robot_lost: exit); `--resume` continues the run",
         "wait": "waiting for it to return (on_robot_lost: wait)",
@@ -374,7 +374,7 @@ def open_robot(
 
 class RobotEnvironments(dict):
     """{task: Environment} on one robot, with the `RobotWatch` on its side (`watch`) and its world (`world`,
-    a `confsm.resume.SimWorld`: the state saved with each checkpoint)."""
+    a `confsm.run.resume.SimWorld`: the state saved with each checkpoint)."""
 
     def __init__(self, envs: dict[str, Environment], watch: RobotWatch, world: Any):
         super().__init__(envs)

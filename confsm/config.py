@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from confsm.env import POSTURE
+from confsm.core.env import POSTURE
 from drivers import config as _config
 
 
@@ -162,7 +162,7 @@ class ExplorationConfig:
     skip_clipped: bool = False
     give_up_after_clipped: int = 0
     # Beyond the paper (issue #16). `motor_babbling` / `goal_babbling`: the nearest-neighbour baselines
-    # (`confsm/baselines.py`): random absolute postures, or the stored posture whose hand point is nearest
+    # (`confsm/core/baselines.py`): random absolute postures, or the stored posture whose hand point is nearest
     # a random goal plus `nn_noise` degrees of Gaussian noise per joint (after `nn_bootstrap` random ones).
     # `pursuit_steps` N > 1: an S-space goal is pursued for up to N closed-loop steps (while within the
     # S-space draw) before a new one is chosen.
@@ -176,7 +176,7 @@ class ExplorationConfig:
     episode_steps: int = 0
     home: list[float] | None = None
     # `memory_start` (with network.context: posture): the learner also keeps every posture it reached with
-    # the state seen there (`confsm.baselines.NearestNeighbourModel`); an episode then starts from the
+    # the state seen there (`confsm.core.baselines.NearestNeighbourModel`); an episode then starts from the
     # stored posture whose state is nearest its goal instead of `home`, and so does a workspace reaching
     # trial (one command from the rest posture, then the closed-loop S-space steps refine it).
     memory_start: bool = False
@@ -198,7 +198,7 @@ class EvaluationConfig:
     steps costs up to 2 `settle_steps` more motions),
     `targets` reaching trials whose start lies `horizon` babbling steps before the target,
     `prediction_samples` transitions. Evaluating: the set's first `targets` trials (a set with fewer is
-    refused; `confsm.heldout.load_heldouts`), `steps` closed-loop commands per trial, success
+    refused; `confsm.evaluation.heldout.load_heldouts`), `steps` closed-loop commands per trial, success
     within `tolerance` (None: 5 px for a marker state, 2 deg for joint angles), reaching every
     `every` epochs (and at the last one; each trial step costs robot time), `settle_steps` steps of
     the settling task after each command of a settled task. The defaults cost 16 x (1 + 4) = 80
@@ -216,7 +216,7 @@ class EvaluationConfig:
     every: int = 1
     settle_steps: int = 5
     # Beyond the paper (issue #16): `workspace_targets` > 0 adds the workspace evaluation of a planar
-    # arm (`confsm.metrics.WorkspaceEvaluator`): targets uniform over the reachable workspace, each
+    # arm (`confsm.evaluation.metrics.WorkspaceEvaluator`): targets uniform over the reachable workspace, each
     # reached from the rest posture `home` in `workspace_steps` steps; error = distance from the target
     # to the (noise-free) hand point reached. Measured at the sample counts `at_samples` (empty: every epoch).
     workspace_targets: int = 0
@@ -227,9 +227,10 @@ class EvaluationConfig:
     # state space (farthest-point order), each kept only if a scripted servo reaches it from rest within
     # `tolerance` in `steps - 1` commands. `babbling`: each trial starts `horizon` babbling steps before its target.
     start: Literal["babbling", "rest"] = "babbling"
-    # The evaluators of this task, named as environments are (`confsm.metrics.make_evaluators`): a built-in
-    # (`heldout`, `workspace`: `BUILTIN_EVALUATORS`) or a `package.module:Class` subclassing
-    # `confsm.metrics.Evaluator`; one name or a list. None: `heldout`, and `workspace` with workspace_targets.
+    # The evaluators of this task, named as environments are (`confsm.evaluation.metrics.make_evaluators`): a
+    # built-in (`heldout`, `workspace`: `BUILTIN_EVALUATORS`) or a `package.module:Class` subclassing
+    # `confsm.evaluation.metrics.Evaluator`; one name or a list. None: `heldout`, and `workspace` with
+    # workspace_targets.
     kind: str | list[str] | None = None
 
     def kinds(self) -> list[str]:
@@ -296,7 +297,7 @@ class TaskConfig:
 
     def needed_capabilities(self) -> dict[str, tuple[Any, str]]:
         """{field: (its value, the environment capability it needs)} for the options of this task that
-        need more of an environment than the protocol's methods (`confsm.env`)."""
+        need more of an environment than the protocol's methods (`confsm.core.env`)."""
         ex, out = self.exploration, {}
         if self.network.context == "posture":
             out["network.context"] = (self.network.context, POSTURE)
@@ -345,7 +346,7 @@ class TaskConfig:
 
 @dataclass
 class PlanarConfig:
-    """The pure-numpy planar arm (`confsm/planar.py`), James-like by default.
+    """The pure-numpy planar arm (`confsm/envs/planar.py`), James-like by default.
 
     Links rotate in a vertical plane seen face-on by a pinhole camera at `distance`; joint 0 at
     `base` (metres in the plane, y up). Joint angles in degrees, relative to the previous link;
@@ -391,14 +392,14 @@ class PlanarConfig:
 BUILTIN_ENVIRONMENTS: dict[str, str | None] = {
     "robot": None,
     "planar": None,
-    "direct": "confsm.direct_env:DirectEnvironments",
+    "direct": "confsm.envs.direct:DirectEnvironments",
 }
 ROBOT_ENVIRONMENTS = frozenset({"robot", "direct"})  # the environments that need `robot:`
 ENVIRONMENT_GROUP = "confsm.environments"  # entry points: name = "package.module:Class"
 # Evaluators built in, by name (`EvaluationConfig.kind`), loaded by name as the environments are.
 BUILTIN_EVALUATORS: dict[str, str] = {
-    "heldout": "confsm.metrics:HeldOutEvaluator",
-    "workspace": "confsm.metrics:WorkspaceEvaluator",
+    "heldout": "confsm.evaluation.metrics:HeldOutEvaluator",
+    "workspace": "confsm.evaluation.metrics:WorkspaceEvaluator",
 }
 _DOTTED = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*$")
 
@@ -433,7 +434,7 @@ class ExperimentConfig:
     tasks: dict[str, TaskConfig]
     # Where the tasks run, loaded by name (`confsm.compose.open_environments`): `robot` (the HAL: CAN
     # cards, cameras, robot clock), `direct` (the same MuJoCo world in process, no bus, no cameras:
-    # `confsm.direct_env:DirectEnvironments` on `sim_bridge.direct:DirectRobot`), `planar` (the numpy
+    # `confsm.envs.direct:DirectEnvironments` on `sim_bridge.direct:DirectRobot`), `planar` (the numpy
     # arm), a `package.module:Class`, or a name in the entry-point group `confsm.environments`. A
     # factory is called with (experiment config, experiment path) and returns one environment per task.
     environment: str = "robot"
@@ -448,7 +449,7 @@ class ExperimentConfig:
     steps_per_epoch: int = 30  # K (Table III)
     iterations: int = 10000  # L (Table III)
     dt: float = 1.0  # seconds between commands (Table III)
-    # When the robot side's liveliness token vanishes (`confsm.robot_watch`): `exit` stops the run (exit
+    # When the robot side's liveliness token vanishes (`confsm.run.robot_watch`): `exit` stops the run (exit
     # status 3, `--resume` continues it), `wait` waits for a robot side to come back and resumes then.
     # Also how long a learner started without a robot waits: `ClientTimeouts.connect`, or for ever.
     on_robot_lost: Literal["wait", "exit"] = "exit"

@@ -1,8 +1,8 @@
 """The direct robot: the MuJoCo world in process with the emulated cards' axes and robot time, no bus, no cameras
 on Zenoh.
 
-`confsm.direct_env` (the learner's `environment: direct`) loads `DirectRobot` by name, as the CLI loads
-a robot driver, and runs each task on it the way `confsm.hal_env.HalEnvironment` runs it on the HAL:
+`confsm.envs.direct` (the learner's `environment: direct`) loads `DirectRobot` by name, as the CLI loads
+a robot driver, and runs each task on it the way `confsm.envs.hal.HalEnvironment` runs it on the HAL:
 
 - joints move along the emulated card's own minimum-jerk trajectory (`drivers.can.card._Axis`: the same
   object the firmware uses, ticked every 1 ms of robot time after the physics, as the lockstep daemon

@@ -7,7 +7,7 @@ at their centres) puts the gaze on the hand. Exact models: `image_jacobian()` (f
 
 import numpy as np
 
-from confsm.env import Transition
+from confsm.core.env import Transition
 
 
 class Head:
@@ -34,7 +34,7 @@ class Head:
 
 
 class Part:
-    """One task's view of the body (implements `confsm.env.Environment`): moves `part`, sees `state`."""
+    """One task's view of the body (implements `confsm.core.env.Environment`): moves `part`, sees `state`."""
 
     # The arm's range keeps the hand's direction inside the eyes' range.
     LIMITS = {"eyes": ([-50.0, -35.0, 0.0], [50.0, 15.0, 50.0]), "arm": ([-20.0] * 3, [20.0] * 3)}

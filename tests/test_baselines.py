@@ -2,11 +2,11 @@
 
 import numpy as np
 
-from confsm.baselines import NearestNeighbourModel
 from confsm.config import load_experiment
-from confsm.learner import TaskLearner
-from confsm.metrics import WorkspaceEvaluator
-from confsm.planar import PlanarArm
+from confsm.core.baselines import NearestNeighbourModel
+from confsm.core.learner import TaskLearner
+from confsm.envs.planar import PlanarArm
+from confsm.evaluation.metrics import WorkspaceEvaluator
 from tests.helpers import explore
 
 EXP = "configs/experiments/arm7_passive.yaml"

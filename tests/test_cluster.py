@@ -17,8 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from confsm.compare import compare, parse_arms
-from confsm.runners import CliRunner, InProcessRunner, RunSpec, open_executor, run_one
+from confsm.evaluation.compare import compare, parse_arms
+from confsm.evaluation.runners import CliRunner, InProcessRunner, RunSpec, open_executor, run_one
 
 distributed = pytest.importorskip("distributed")
 psutil = pytest.importorskip("psutil")

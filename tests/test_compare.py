@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from confsm.compare import ARMS, compare, parse_arms
-from confsm.runners import CliRunner, InProcessRunner, RunSpec
-from confsm.stats import aggregate, samples_to_threshold, sign_flip_test
+from confsm.evaluation.compare import ARMS, compare, parse_arms
+from confsm.evaluation.runners import CliRunner, InProcessRunner, RunSpec
+from confsm.evaluation.stats import aggregate, samples_to_threshold, sign_flip_test
 
 ROOT = Path(__file__).resolve().parents[1]
 PLANAR = ROOT / "configs/experiments/planar_active.yaml"
@@ -258,7 +258,7 @@ def test_sigterm_kills_the_runs_in_flight(tmp_path):
 
 
 def test_a_seed_without_a_value_at_the_budget_is_left_out_of_the_pairs(tmp_path):
-    from confsm.compare import analyse
+    from confsm.evaluation.compare import analyse
 
     def write(path, errors):
         path.mkdir(parents=True)

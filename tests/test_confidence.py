@@ -5,11 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from confsm.confidence import ConfidenceMap, GlobalConfidence, normalised
 from confsm.config import ConfidenceConfig, StateConfig, TaskConfig
-from confsm.env import Transition
-from confsm.exploration import Choice
-from confsm.learner import TaskLearner
+from confsm.core.confidence import ConfidenceMap, GlobalConfidence, normalised
+from confsm.core.env import Transition
+from confsm.core.exploration import Choice
+from confsm.core.learner import TaskLearner
 
 
 def test_eq11_and_eq12_against_a_hand_computation():

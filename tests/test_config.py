@@ -154,7 +154,7 @@ class _Arms(dict):
     closed = False
 
     def __init__(self, exp, exp_path):
-        from confsm.planar import PlanarArm
+        from confsm.envs.planar import PlanarArm
 
         super().__init__({name: PlanarArm(exp.planar) for name in exp.tasks})
         self.path = exp_path
@@ -168,7 +168,7 @@ def test_a_factory_by_dotted_name_gets_the_config_and_path(tmp_path):
 
     from confsm.compose import open_environments
     from confsm.config import load_experiment
-    from confsm.env import FreeThreads
+    from confsm.core.env import FreeThreads
 
     p = write_experiment(tmp_path, "environment: tests.test_config:_Arms")
     exp = load_experiment(p)

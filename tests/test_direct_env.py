@@ -1,4 +1,4 @@
-"""The direct environment (`environment: direct`, confsm/direct_env.py on sim_bridge/direct.py) against the HAL."""
+"""The direct environment (`environment: direct`, confsm/envs/direct.py on sim_bridge/direct.py) against the HAL."""
 
 import contextlib
 import json
@@ -77,7 +77,7 @@ def test_confsm_run_on_the_direct_environment_completes(tmp_path):
 
 def test_direct_threads_take_turns_in_robot_time():
     """Two tasks' threads on one direct world advance it only when both wait (lockstep order)."""
-    from confsm.direct_env import DirectEnvironments
+    from confsm.envs.direct import DirectEnvironments
 
     exp = load_experiment(JAMES)
     envs = DirectEnvironments(exp, JAMES)
@@ -104,7 +104,7 @@ def test_direct_threads_take_turns_in_robot_time():
         envs.close()
 
 
-@pytest.mark.parametrize("name", ["direct", "confsm.direct_env:DirectEnvironments"])
+@pytest.mark.parametrize("name", ["direct", "confsm.envs.direct:DirectEnvironments"])
 def test_direct_by_alias_or_dotted_name(name):
     exp = load_experiment(JAMES, [f"environment={name}", "epochs=1"])
     with contextlib.ExitStack() as stack:

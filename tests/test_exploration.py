@@ -5,11 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from confsm.confidence import ConfidenceMap
 from confsm.config import ConfidenceConfig, ExplorationConfig, MotorConfig, PlanarConfig, StateConfig, TaskConfig
-from confsm.exploration import Choice, Explorer
-from confsm.learner import TaskLearner
-from confsm.planar import PlanarArm
+from confsm.core.confidence import ConfidenceMap
+from confsm.core.exploration import Choice, Explorer
+from confsm.core.learner import TaskLearner
+from confsm.envs.planar import PlanarArm
 
 LOW, HIGH = np.array([0.0, 0.0]), np.array([320.0, 240.0])
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from confsm.robot_watch import RobotLost, RobotWatch
+from confsm.run.robot_watch import RobotLost, RobotWatch
 from drivers.liveliness import declare_alive
 from drivers.zenoh_session import free_tcp_endpoint
 from tests.helpers import ROOT, confsm
@@ -189,7 +189,7 @@ def test_a_replay_onto_a_port_in_use_is_one_line_naming_it(tmp_path):
     """The replay listens where the recorded robot did: a robot still up there is named, not a Zenoh error."""
     import socket
 
-    from confsm.record import McapLog, robot_metadata
+    from confsm.robot_tools.record import McapLog, robot_metadata
     from drivers.robot import load_robot
 
     path = tmp_path / "rec.mcap"

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from confsm.config import StateConfig, TaskConfig, load_experiment
-from confsm.hal_env import FixatedState, Fixation, HalEnvironment, HalRobot
-from confsm.metrics import state_distance
+from confsm.envs.hal import FixatedState, Fixation, HalEnvironment, HalRobot
+from confsm.evaluation.metrics import state_distance
 from drivers.can.motion_control import MotionControlError, MotionNotConfirmed
 from drivers.robot import load_robot
 from drivers.robot_client import RobotClientError

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from confsm.config import load_experiment
-from confsm.heldout import build_heldout, build_heldouts
-from confsm.metrics import reach_trials
-from confsm.planar import PlanarArm, make_planar_envs
-from confsm.state_space import command_box, state_distance
+from confsm.core.state_space import command_box, state_distance
+from confsm.envs.planar import PlanarArm, make_planar_envs
+from confsm.evaluation.heldout import build_heldout, build_heldouts
+from confsm.evaluation.metrics import reach_trials
 
 ROOT = Path(__file__).resolve().parents[1]
 PLANAR = ROOT / "configs/experiments/planar_active.yaml"

@@ -13,9 +13,9 @@ import pytest
 import yaml
 
 from confsm.config import ExperimentConfig, load_experiment
-from confsm.experiment import make_learners, run_experiment
-from confsm.planar import make_planar_envs
-from confsm.store import SampleStore, checkpoint_path, load_checkpoint
+from confsm.envs.planar import make_planar_envs
+from confsm.run.experiment import make_learners, run_experiment
+from confsm.run.store import SampleStore, checkpoint_path, load_checkpoint
 from drivers import config as _config
 from tests.helpers import explore
 from tests.test_store import same
@@ -102,8 +102,8 @@ CHILD = """
 import sys, time
 sys.path.insert(0, {root!r})
 from confsm.config import load_experiment
-from confsm.experiment import run_experiment
-from confsm.planar import PlanarArm, make_planar_envs
+from confsm.run.experiment import run_experiment
+from confsm.envs.planar import PlanarArm, make_planar_envs
 
 class SlowArm(PlanarArm):
     def step(self, u):
@@ -200,7 +200,7 @@ def test_a_run_folder_has_one_writer(tmp_path):
     """A second process resuming a run that is still going would interleave its steps: it is refused."""
     import fcntl
 
-    from confsm.run_folder import LOCK
+    from confsm.run.folder import LOCK
 
     tmp_path.mkdir(exist_ok=True)
     with open(tmp_path / LOCK, "w") as held:
@@ -263,7 +263,12 @@ def test_stages_learn_in_turn_while_the_earlier_task_serves(tmp_path, waiting):
     with SampleStore(tmp_path / "samples.sqlite") as st:
         assert {r.epoch for r in st.records("fix")} == {1, 2} and st.count("fix") == 12
         assert {r.epoch for r in st.records("reach")} == {3, 4} and st.count("reach") == 12
-    assert lines[-1]["tasks"]["reach"]["us_per_iteration"] > 0
+    last = lines[-1]["tasks"]["reach"]
+    # babbling leaves reach wherever its thread got to (timing): its steps may all leave the view
+    if last["valid_samples"] or waiting == "hold":
+        assert last["us_per_iteration"] > 0
+    else:
+        assert last["us_per_iteration"] is None  # nothing valid to learn from: no iteration timed
     if waiting == "hold":
         assert fix.steps > 12 and reach.steps == 12  # fix served while reach learned; reach held before
     else:
@@ -310,7 +315,7 @@ ARM7 = "configs/experiments/arm7_passive.yaml"
 
 
 def _drive(cfg, n, seed=3, learn_every=0):
-    from confsm.learner import TaskLearner
+    from confsm.core.learner import TaskLearner
 
     env = make_planar_envs(cfg)["reach"]
     lr = TaskLearner("reach", cfg.tasks["reach"], seed)
@@ -330,7 +335,7 @@ def test_posture_context_models_train_on_the_postures():
 
 def test_local_linear_model_recovers_a_linear_map():
     from confsm.config import NetworkConfig
-    from confsm.learner import LocalLinearModels
+    from confsm.core.learner import LocalLinearModels
 
     rng = np.random.default_rng(0)
     j = rng.normal(size=(2, 3))

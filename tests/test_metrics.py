@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 from linear_head import Head, image_jacobian, make_envs
 
-from confsm.confidence import ConfidenceMap
 from confsm.config import load_experiment
-from confsm.experiment import run_experiment
-from confsm.heldout import (
+from confsm.core.confidence import ConfidenceMap
+from confsm.core.state_space import command_box, state_distance
+from confsm.envs.planar import PlanarArm, make_planar_envs
+from confsm.evaluation.heldout import (
     BroydenServo,
     HeldOut,
     build_heldout,
@@ -20,7 +21,7 @@ from confsm.heldout import (
     save_heldouts,
     write_heldouts,
 )
-from confsm.metrics import (
+from confsm.evaluation.metrics import (
     closed_loop,
     confidence_coverage,
     coverage,
@@ -30,8 +31,7 @@ from confsm.metrics import (
     reachable_cells,
     summary_lines,
 )
-from confsm.planar import PlanarArm, make_planar_envs
-from confsm.state_space import command_box, state_distance
+from confsm.run.experiment import run_experiment
 
 ROOT = Path(__file__).resolve().parents[1]
 PLANAR = ROOT / "configs/experiments/planar_active.yaml"

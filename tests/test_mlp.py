@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from confsm.config import NetworkConfig
-from confsm.mlp import MLPBank, SensorimotorModels
+from confsm.core.mlp import MLPBank, SensorimotorModels
 
 
 def autograd_step(w1, w2, x, t, eta, tau, n_in, n_out):

@@ -24,10 +24,10 @@ import pytest
 
 from confsm.compose import find_heldouts, open_environments, resolve_robot
 from confsm.config import load_experiment
-from confsm.env import Transition
-from confsm.experiment import run_experiment
-from confsm.heldout import HeldOut, heldout_path, load_heldouts
-from confsm.metrics import HeldOutEvaluator, make_evaluators
+from confsm.core.env import Transition
+from confsm.evaluation.heldout import HeldOut, heldout_path, load_heldouts
+from confsm.evaluation.metrics import HeldOutEvaluator, make_evaluators
+from confsm.run.experiment import run_experiment
 from drivers.config import ConfigError
 from drivers.robot import load_robot
 
@@ -154,7 +154,7 @@ def test_the_walkthrough_runs_from_a_module_outside_the_repo(arm, tmp_path):
 
 # --- 2. one transition type -----------------------------------------------------------------------------
 def test_the_transition_declares_every_field_an_option_reads():
-    from confsm.planar import PostureTransition
+    from confsm.envs.planar import PostureTransition
 
     assert {"q", "q_next", "unconfirmed"} <= {f.name for f in dataclasses.fields(Transition)}
     assert PostureTransition is Transition
@@ -193,7 +193,7 @@ def test_an_object_that_is_not_an_environment_is_refused(arm):
     exp = load_experiment(arm, ["environment=blindarm:bare", "tasks.reach.evaluation.kind=[]"])
     with contextlib.ExitStack() as stack, pytest.raises(ConfigError) as e:
         open_environments(exp, arm, [], True, stack)
-    one_line(e, "field 'environment'", "confsm.env.Environment", "Bare has no ['capabilities']")
+    one_line(e, "field 'environment'", "confsm.core.env.Environment", "Bare has no ['capabilities']")
 
 
 # --- 4. evaluators named in config ----------------------------------------------------------------------
@@ -209,8 +209,8 @@ def test_evaluators_are_named_in_config_built_in_and_own(arm):
 
 
 def test_an_evaluator_serves_only_the_tasks_naming_it(arm):
-    from confsm.learner import TaskLearner
-    from confsm.metrics import ForTasks
+    from confsm.core.learner import TaskLearner
+    from confsm.evaluation.metrics import ForTasks
 
     exp = load_experiment(arm, [*TINY, "tasks.reach.evaluation.kind=myarm:HomeReach"])
     exp.tasks["other"] = dataclasses.replace(
@@ -246,7 +246,7 @@ def test_the_workspace_evaluator_is_refused_on_an_arm_it_cannot_serve(arm):
     "kind, expected",
     [
         ("no_such_module:Eval", "an evaluator: an importable 'package.module:Class'"),
-        ("json:dumps", "a subclass of confsm.metrics.Evaluator"),
+        ("json:dumps", "a subclass of confsm.evaluation.metrics.Evaluator"),
     ],
 )
 def test_an_evaluator_that_does_not_load_is_refused_at_start(arm, kind, expected):
@@ -284,7 +284,7 @@ def test_a_real_robot_evaluates_on_its_own_set(tmp_path, caplog):
 
 
 def test_which_body_a_set_belongs_to():
-    from confsm.heldout import foreign_heldout
+    from confsm.evaluation.heldout import foreign_heldout
 
     sim, real = load_robot(ROOT / "configs/robots/james.yaml"), load_robot(ROOT / "configs/robots/james_hardware.yaml")
     icub = load_robot(ROOT / "configs/robots/icub.yaml")

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from confsm.config import load_experiment
-from confsm.store import SampleStore
-from confsm.vision import MarkerConfig, detect_marker
+from confsm.envs.vision import MarkerConfig, detect_marker
+from confsm.run.store import SampleStore
 from drivers.can.bus import make_bus
 from drivers.can.motion_control import MotionControl
 from drivers.config import ConfigError

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from confsm.config import load_experiment
-from confsm.planar import PlanarArm, PostureTransition, geometric_links, redundant_arm_config
+from confsm.envs.planar import PlanarArm, PostureTransition, geometric_links, redundant_arm_config
 
 
 def test_geometric_links_sum_to_one():

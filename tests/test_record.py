@@ -1,4 +1,4 @@
-"""Record and replay in MCAP (confsm/record.py): a simulated James recorded for a few seconds and read back
+"""Record and replay in MCAP (confsm/robot_tools/record.py): a simulated James recorded for a few seconds and read back
 with `mcap.reader.make_reader`; a recording replayed into a CameraSubscriber and a python-can bus."""
 
 from __future__ import annotations
@@ -17,9 +17,9 @@ pytest.importorskip("mcap")
 
 from mcap.reader import make_reader  # noqa: E402
 
-from confsm.record import McapLog, read_robot_config, record_robot, replay, robot_metadata, write_steps  # noqa: E402
-from confsm.store import StepRecord  # noqa: E402
-from confsm.vision import MarkerConfig  # noqa: E402
+from confsm.core.steps import StepRecord  # noqa: E402
+from confsm.envs.vision import MarkerConfig  # noqa: E402
+from confsm.robot_tools.record import McapLog, read_robot_config, record_robot, replay, robot_metadata, write_steps  # noqa: E402
 from drivers.camera import CameraSubscriber  # noqa: E402
 from drivers.can import protocol as p  # noqa: E402
 from drivers.can.bus import make_bus  # noqa: E402
@@ -78,7 +78,7 @@ def test_a_recording_replays_into_a_camera_subscriber_and_a_can_bus(tmp_path):
     robot = load_robot(JAMES)
     path = tmp_path / "synthetic.mcap"
     t0 = 1_700_000_000.0
-    from confsm.record import can_message, frame_message
+    from confsm.robot_tools.record import can_message, frame_message
     from drivers.camera import Frame
 
     with McapLog(path, robot_metadata(robot)) as out:
@@ -140,7 +140,7 @@ def test_a_run_with_record_and_view_writes_its_steps(tmp_path):
     import subprocess
     import sys
 
-    from confsm.view import RRD_MAGIC
+    from confsm.robot_tools.view import RRD_MAGIC
 
     mcap_path, rrd = tmp_path / "run.mcap", tmp_path / "run.rrd"
     args = ["run", str(ROOT / "configs/experiments/planar_active.yaml"), "--out", str(tmp_path / "run")]

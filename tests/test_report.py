@@ -8,14 +8,14 @@ import pytest
 from linear_head import make_envs
 
 from confsm.config import load_experiment
-from confsm.experiment import run_experiment
-from confsm.figures import map_axes, maps_figure
-from confsm.heldout import build_heldouts
-from confsm.metrics import make_evaluators
-from confsm.planar import make_planar_envs
-from confsm.report import Run, confidence_activeness_figure, heldout_figure, views, write_report
-from confsm.report import main as report_main
-from confsm.run_folder import read_confidence
+from confsm.envs.planar import make_planar_envs
+from confsm.evaluation.heldout import build_heldouts
+from confsm.evaluation.metrics import make_evaluators
+from confsm.evaluation.report import Run, confidence_activeness_figure, heldout_figure, views, write_report
+from confsm.evaluation.report import main as report_main
+from confsm.run.experiment import run_experiment
+from confsm.run.figures import map_axes, maps_figure
+from confsm.run.folder import read_confidence
 
 ROOT = Path(__file__).resolve().parents[1]
 PLANAR = ROOT / "configs/experiments/planar_active.yaml"

@@ -26,12 +26,12 @@ import numpy as np
 import pytest
 
 from confsm.config import load_experiment
-from confsm.experiment import run_experiment
-from confsm.planar import PlanarArm, make_planar_envs
-from confsm.resume import SimWorld
-from confsm.robot_watch import EXIT_ROBOT_LOST, RobotLost
-from confsm.run_folder import RunFolderError, read_metrics, saved_world, world_file
-from confsm.store import StepRecord
+from confsm.core.steps import StepRecord
+from confsm.envs.planar import PlanarArm, make_planar_envs
+from confsm.run.experiment import run_experiment
+from confsm.run.folder import RunFolderError, read_metrics, saved_world, world_file
+from confsm.run.resume import SimWorld
+from confsm.run.robot_watch import EXIT_ROBOT_LOST, RobotLost
 from drivers.sim_state import state_key
 from drivers.zenoh_session import ZenohConfig, free_tcp_endpoint, open_session
 from tests import helpers
@@ -64,7 +64,7 @@ def metrics(run: Path) -> list[dict]:
 
 
 class ArmsWorld:
-    """The planar arms' whole state (pose, time, noise RNG) as a `confsm.resume.World`."""
+    """The planar arms' whole state (pose, time, noise RNG) as a `confsm.run.resume.World`."""
 
     def __init__(self, arms: dict[str, PlanarArm]):
         self.arms, self.loaded = arms, None

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from confsm.robot_watch import EXIT_ROBOT_LOST
+from confsm.run.robot_watch import EXIT_ROBOT_LOST
 from drivers.zenoh_session import free_tcp_endpoint
 from tests import helpers
 from tests.helpers import Lines, store_rows

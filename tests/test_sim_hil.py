@@ -23,7 +23,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from confsm.vision import MarkerConfig, detect_marker
+from confsm.envs.vision import MarkerConfig, detect_marker
 from drivers.camera import CameraSubscriber
 from drivers.can import protocol as p
 from drivers.can.bus import make_bus

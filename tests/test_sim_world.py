@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from confsm.vision import MarkerConfig, detect_marker
+from confsm.envs.vision import MarkerConfig, detect_marker
 from drivers.config import ConfigError
 from drivers.robot import load_robot
 from sim_bridge.models import HIDDEN_FROM_EYES

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from confsm.stats import sign_flip_test
+from confsm.evaluation.stats import sign_flip_test
 
 # p-values of the hand-written exact sign-flip test (all 2^n patterns, on the differences and on
 # their signed ranks), computed before it was replaced: (p two-sided, p greater, n) per case.

@@ -20,7 +20,7 @@ from collections.abc import Callable, Iterator
 
 import pytest
 
-from confsm.progress import Progress, say
+from confsm.run.progress import Progress, say
 from drivers.zenoh_session import free_tcp_endpoint
 from tests.helpers import ROOT, Lines, store_rows
 
@@ -175,7 +175,7 @@ def test_record_stops_on_sigint_and_closes_its_file(tmp_path, start_job):
 
 
 def test_view_stops_on_sigterm_and_ends_its_stream(tmp_path, start_job):
-    from confsm.view import RRD_MAGIC
+    from confsm.robot_tools.view import RRD_MAGIC
 
     rrd = tmp_path / "view.rrd"
     job = start_job(["view", str(JAMES), "--save", str(rrd), *free_robot("stops")])
@@ -187,7 +187,7 @@ def test_view_stops_on_sigterm_and_ends_its_stream(tmp_path, start_job):
 
 def test_replay_stops_on_sigint_in_a_gap_of_the_recording(tmp_path, start_job):
     """Two clock ticks 1000 robot s apart: the replay waits between them, and a signal ends that wait."""
-    from confsm.record import McapLog, robot_metadata
+    from confsm.robot_tools.record import McapLog, robot_metadata
     from drivers.robot import load_robot
 
     path = tmp_path / "gap.mcap"

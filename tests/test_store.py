@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from confsm.config import StateConfig, TaskConfig
-from confsm.learner import TaskLearner
-from confsm.store import (
+from confsm.core.learner import TaskLearner
+from confsm.run.store import (
     BadSample,
     SampleStore,
     StepRecord,
@@ -89,7 +89,7 @@ CHILD = """
 import sys
 sys.path.insert(0, {root!r})
 from tests.test_store import record
-from confsm.store import SampleStore
+from confsm.run.store import SampleStore
 st = SampleStore({path!r})
 for i in range(100000):
     st.add(record(i))
@@ -217,7 +217,7 @@ def test_a_store_from_before_the_robot_column_is_migrated_and_rows_name_their_ro
 
 
 def test_a_damaged_store_is_one_line_naming_the_file(tmp_path):
-    from confsm.run_folder import RunFolderError
+    from confsm.run.folder import RunFolderError
 
     path = tmp_path / "samples.sqlite"
     path.write_bytes(b"not a database at all" * 100)
@@ -227,7 +227,7 @@ def test_a_damaged_store_is_one_line_naming_the_file(tmp_path):
 
 
 def test_a_damaged_checkpoint_is_one_line_naming_the_file(tmp_path):
-    from confsm.run_folder import RunFolderError
+    from confsm.run.folder import RunFolderError
 
     path = checkpoint_path(tmp_path, 2)
     save_checkpoint(path, {"epoch": 2, "w": np.arange(1000.0)})

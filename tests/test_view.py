@@ -1,4 +1,4 @@
-"""The Rerun view (confsm/view.py), headless: a simulated James and a run's steps logged to .rrd files,
+"""The Rerun view (confsm/robot_tools/view.py), headless: a simulated James and a run's steps logged to .rrd files,
 checked by their header and read back with Rerun's own RrdReader."""
 
 from __future__ import annotations
@@ -11,8 +11,9 @@ import pytest
 
 pytest.importorskip("rerun")
 
-from confsm.store import SampleStore, StepRecord  # noqa: E402
-from confsm.view import RRD_MAGIC, RobotView, RunView, close_stream, open_stream  # noqa: E402
+from confsm.core.steps import StepRecord  # noqa: E402
+from confsm.robot_tools.view import RRD_MAGIC, RobotView, RunView, close_stream, open_stream  # noqa: E402
+from confsm.run.store import SampleStore  # noqa: E402
 from tests.helpers import simulated_james  # noqa: E402
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from confsm.vision import Detection, MarkerConfig, detect_marker
+from confsm.envs.vision import Detection, MarkerConfig, detect_marker
 from drivers.config import ConfigError, from_dict
 
 W, H = 320, 240

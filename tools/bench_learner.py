@@ -28,10 +28,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from confsm.config import load_experiment  # noqa: E402
-from confsm.experiment import run_experiment  # noqa: E402
-from confsm.figures import write_comparison  # noqa: E402
-from confsm.mlp import MLPBank  # noqa: E402
-from confsm.planar import make_planar_envs  # noqa: E402
+from confsm.core.mlp import MLPBank  # noqa: E402
+from confsm.envs.planar import make_planar_envs  # noqa: E402
+from confsm.run.experiment import run_experiment  # noqa: E402
+from confsm.run.figures import write_comparison  # noqa: E402
 from tests.test_mlp import torch_fit  # noqa: E402
 
 ARMS = {

@@ -115,8 +115,8 @@ def stored(run: Path) -> list[tuple]:
 
 def learner_alone(exp_path: Path, sets: list[str], run_dir: Path) -> dict:
     """Train a fresh learner per task on run_dir's stored samples, epoch by epoch; phase seconds."""
-    from confsm.learner import TaskLearner
-    from confsm.store import SampleStore
+    from confsm.core.learner import TaskLearner
+    from confsm.run.store import SampleStore
 
     exp = load_experiment(exp_path, sets)
     seeds = np.random.SeedSequence(exp.seed).spawn(len(exp.tasks))
@@ -136,7 +136,7 @@ def learner_alone(exp_path: Path, sets: list[str], run_dir: Path) -> dict:
 
 def warm_up(exp_path: Path, sets: list[str]) -> None:
     """Compile the training kernel (numba JIT) before timing, so that no run pays for it."""
-    from confsm.learner import TaskLearner
+    from confsm.core.learner import TaskLearner
 
     exp = load_experiment(exp_path, sets)
     name, task = next(iter(exp.tasks.items()))

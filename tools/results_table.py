@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from confsm.run_folder import read_metrics
-from confsm.stats import samples_to_threshold, sign_flip_test
+from confsm.evaluation.stats import samples_to_threshold, sign_flip_test
+from confsm.run.folder import read_metrics
 
 
 def load(root: Path, task: str, key: str) -> dict[str, dict[int, dict[int, dict]]]:

@@ -1,7 +1,7 @@
 # Beyond the paper (issue #16): the redundant-arm benchmark of the exploration literature on the numpy
-# planar arm (confsm/planar.py, observe: hand): 7 joints limited to +-60 deg, link lengths in the
-# geometric ratio 3 summing to 1 (confsm.planar.geometric_links(7)), the hand point observed with
-# Gaussian noise of 0.02. Evaluation (confsm.metrics.WorkspaceEvaluator): 200 targets uniform over the
+# planar arm (confsm/envs/planar.py, observe: hand): 7 joints limited to +-60 deg, link lengths in the
+# geometric ratio 3 summing to 1 (confsm.envs.planar.geometric_links(7)), the hand point observed with
+# Gaussian noise of 0.02. Evaluation (confsm.evaluation.metrics.WorkspaceEvaluator): 200 targets uniform over the
 # reachable workspace, reached from the rest posture (all joints 0) in 25 steps, at 100/300/600/1000/2000
 # samples (K = 100 so that epochs end there). This file is the passive arm (U-space babbling, the paper's
 # models); the other arm7_*.yaml files are the other arms of `confsm compare`.

@@ -1,4 +1,4 @@
-# The James experiment on the numpy planar arm (confsm/planar.py): fast, for tests and
+# The James experiment on the numpy planar arm (confsm/envs/planar.py): fast, for tests and
 # development. Same task shape and parameters as james_active.yaml; shrink E, K, L with
 # --set epochs=2 steps_per_epoch=10 iterations=200 for a quick run.
 name: planar_active

@@ -17,12 +17,13 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from confsm.config import ExperimentConfig
-from confsm.env import Environment, TaskThreads
-from confsm.learner import TaskLearner
-from confsm.progress import Progress
-from confsm.robot_watch import RobotWatch
-from confsm.run_folder import RunFolderError
-from confsm.store import SampleStore, StepRecord, step_differences
+from confsm.core.env import Environment, TaskThreads
+from confsm.core.learner import TaskLearner
+from confsm.core.steps import StepRecord
+from confsm.run.folder import RunFolderError
+from confsm.run.progress import Progress
+from confsm.run.robot_watch import RobotWatch
+from confsm.run.store import SampleStore, step_differences
 
 
 class TaskLoop:

@@ -17,10 +17,11 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Protocol
 
-from confsm.learner import TaskLearner
-from confsm.robot_watch import RobotLost
-from confsm.run_folder import RunFolderError
-from confsm.store import SampleStore, StepRecord
+from confsm.core.learner import TaskLearner
+from confsm.core.steps import StepRecord
+from confsm.run.folder import RunFolderError
+from confsm.run.robot_watch import RobotLost
+from confsm.run.store import SampleStore
 from drivers.sim_state import SimStateError, fetch_state, load_state
 
 log = logging.getLogger(__name__)

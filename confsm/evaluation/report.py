@@ -1,8 +1,8 @@
 """`confsm report RUN_DIR [RUN_DIR ...]`: the paper's figures from run folders, and a report.md.
 
 From each run's config, metrics.jsonl, sample store and held-out evaluations (`eval/`, written by
-`confsm.metrics.HeldOutEvaluator`):
-- Fig. 5 left and right (`confsm.figures`: confidence maps at epochs 0, 5, 10, 15, 20 and S-space
+`confsm.evaluation.metrics.HeldOutEvaluator`):
+- Fig. 5 left and right (`confsm.run.figures`: confidence maps at epochs 0, 5, 10, 15, 20 and S-space
   steps per epoch; with several runs side by side, e.g. the paper's prediction/active,
   control/active, prediction/passive, control/passive columns);
 - Fig. 6 `fig6_prediction_<task>.png`: prediction trials at the last evaluation: the state, the
@@ -31,10 +31,10 @@ import numpy as np  # noqa: E402
 from matplotlib.artist import Artist  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
-from confsm.figures import save, write_comparison, write_run_figures  # noqa: E402
-from confsm.run_folder import CONFIG, STORE, RunFolderError, eval_files, read_config, read_metrics  # noqa: E402
-from confsm.state_space import default_tolerance, state_unit  # noqa: E402
-from confsm.store import SampleStore  # noqa: E402
+from confsm.core.state_space import default_tolerance, state_unit  # noqa: E402
+from confsm.run.figures import save, write_comparison, write_run_figures  # noqa: E402
+from confsm.run.folder import CONFIG, STORE, RunFolderError, eval_files, read_config, read_metrics  # noqa: E402
+from confsm.run.store import SampleStore  # noqa: E402
 
 HELDOUT_CURVES = [
     ("heldout_reach_error", "held-out reaching error"),
@@ -338,7 +338,7 @@ def _final_table(runs: Sequence[Run]) -> list[str]:
 
 
 def _fig5_title(name: str) -> str:
-    """Titles of the figures `confsm.figures` writes."""
+    """Titles of the figures `confsm.run.figures` writes."""
     for prefix, title in (
         ("fig5_confidence_maps", "Fig. 5 left: confidence maps (light = confident)"),
         ("fig5_s_space", "Fig. 5 right: S-space steps per epoch"),
@@ -409,7 +409,7 @@ def write_report(
         "Reaching error: mean final distance to held-out targets after the closed-loop S-space commands "
         "(pixels, mean over cameras, for a marker state; degrees for joint angles); coverage: share of the "
         "reachable cells (from the held-out babbling run) with a training sample; confidence coverage: "
-        "share of reachable cells with control C > 0.5 (`confsm/metrics.py`).",
+        "share of reachable cells with control C > 0.5 (`confsm/evaluation/metrics.py`).",
         "",
         "## Figures",
         "",

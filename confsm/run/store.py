@@ -26,14 +26,15 @@ import json
 import os
 import sqlite3
 import threading
-from dataclasses import dataclass, fields
+from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from confsm.run_folder import CHECKPOINT_GLOB, RunFolderError
+from confsm.core.steps import StepRecord
+from confsm.run.folder import CHECKPOINT_GLOB, RunFolderError
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS samples (
@@ -58,42 +59,6 @@ CREATE TABLE IF NOT EXISTS samples (
 """
 
 _VECTORS = ("s", "s_next", "u_cmd", "u", "ds", "goal")
-
-
-@dataclass
-class StepRecord:
-    """One exploration step as stored.
-
-    `mode` is "U" or "S"; `goal` the S-space desired state and `goal_cell` its flat cell index
-    (neighbour generators). `e_u` (eq. 8), `e_s` (prediction error) and `e_p` (eq. 9-10: distance
-    from the goal to the reached state, S-space steps) are None when not defined. `cell` is the
-    flat confidence-grid index of `s`; `scored` says whether the step updated the confidence,
-    and `c_control`, `c_prediction` are that cell's confidences after the step. `robot` is the
-    instance of the robot that took the step (None: not known, e.g. the planar arm).
-    """
-
-    task: str
-    epoch: int
-    step: int
-    time: float
-    s: np.ndarray | None
-    s_next: np.ndarray | None
-    u_cmd: np.ndarray
-    u: np.ndarray
-    ds: np.ndarray | None
-    mode: str
-    goal: np.ndarray | None
-    goal_cell: int | None
-    clipped: bool
-    valid: bool
-    e_u: float | None
-    e_s: float | None
-    e_p: float | None
-    cell: int | None
-    scored: bool
-    c_control: float | None
-    c_prediction: float | None
-    robot: str | None = None
 
 
 _COLUMNS = [f.name for f in fields(StepRecord)]

@@ -8,11 +8,11 @@ untrained state, recorded before any step so that figures can start from it.
 Stages (`TaskConfig.after`, the paper's iCub order): a task after another learns in the next E
 epochs, so a run has E per stage. While one stage explores, the tasks of earlier stages run as
 servos toward their goals and later ones hold or babble, in threads beside it, nothing recorded.
-Those threads are `confsm/task_loop.py`'s.
+Those threads are `confsm/run/task_loop.py`'s.
 
-The run folder (`out_dir`, written through `confsm/run_writer.py`):
+The run folder (`out_dir`, written through `confsm/run/writer.py`):
 - `config.yaml`: the config used;
-- `samples.sqlite`: every step, committed as it is taken (`confsm/store.py`);
+- `samples.sqlite`: every step, committed as it is taken (`confsm/run/store.py`);
 - `checkpoints/epoch_NNN.pt`: per epoch, each task's weights, confidences, give-up counts, goal pursued and RNG
   states (exploration, minibatches), torch's RNG state, the tasks' home poses and the run's history;
 - `checkpoints/epoch_NNN.world`: beside it, the robot side's world state then (`World`: a simulator's);
@@ -23,9 +23,9 @@ The run folder (`out_dir`, written through `confsm/run_writer.py`):
   whatever the evaluators returned;
 - `confidence.npz`: per task, the control and prediction maps at the end of each of its epochs
   (`<task>.control`, `<task>.prediction`: epochs x grid; `<task>.epochs`, its own epochs);
-- the figures (`confsm/figures.py`).
+- the figures (`confsm/run/figures.py`).
 
-Resume (`resume=True`, `confsm/resume.py`): the last checkpoint is loaded and the samples up to it added
+Resume (`resume=True`, `confsm/run/resume.py`): the last checkpoint is loaded and the samples up to it added
 for learning. Which promise holds depends on the robot side:
 - a simulator in lockstep (or `auto`: lockstep while a learner is attached), its world loaded back to its
   state at the checkpoint before the environments connected (`world.loaded`): the same run. The
@@ -52,15 +52,15 @@ import numpy as np
 import torch
 
 from confsm.config import ExperimentConfig
-from confsm.env import Environment, FreeThreads, TaskThreads
-from confsm.learner import TaskLearner
-from confsm.progress import Progress
-from confsm.resume import World, restore
-from confsm.robot_watch import RobotWatch
-from confsm.run_folder import RunFolderError, world_file
-from confsm.run_writer import RunFolder
-from confsm.store import StepRecord
-from confsm.task_loop import TaskLoop
+from confsm.core.env import Environment, FreeThreads, TaskThreads
+from confsm.core.learner import TaskLearner
+from confsm.core.steps import StepRecord
+from confsm.run.folder import RunFolderError, world_file
+from confsm.run.progress import Progress
+from confsm.run.resume import World, restore
+from confsm.run.robot_watch import RobotWatch
+from confsm.run.task_loop import TaskLoop
+from confsm.run.writer import RunFolder
 
 Evaluator = Callable[[TaskLearner, Environment, int], Mapping[str, Any]]
 
@@ -263,10 +263,10 @@ def run_experiment(
     them one at a time; default: no coordination). While Phi and Psi train off line, a lockstep world
     stands still by itself (the learner is busy); a real robot simply holds its pose. `robot` watches
     the robot side: each stored step names its instance, and once it is gone the run raises RobotLost.
-    `world` is the robot side's world state (`confsm.resume.World`), saved with each checkpoint; a resume
+    `world` is the robot side's world state (`confsm.run.resume.World`), saved with each checkpoint; a resume
     whose world was loaded with the last checkpoint's before the environments connected is the same run.
     """
-    from confsm.figures import write_run_figures  # matplotlib only when a run is written
+    from confsm.run.figures import write_run_figures  # matplotlib only when a run is written
 
     run = _Run(cfg, envs, out_dir, progress, evaluators, threads or FreeThreads(), robot, world)
     torch_threads = torch.get_num_threads()

@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any
 import can
 import numpy as np
 
-from confsm.record import RobotTap, joint_angles
+from confsm.robot_tools.record import RobotTap, joint_angles
 from drivers.camera import Frame
 
 if TYPE_CHECKING:
@@ -33,10 +33,10 @@ if TYPE_CHECKING:
     import zenoh
 
     from confsm.config import ExperimentConfig
-    from confsm.vision import MarkerConfig
+    from confsm.envs.vision import MarkerConfig
     from drivers.robot import RobotConfig
 
-log = logging.getLogger("confsm.view")
+log = logging.getLogger("confsm.robot_tools.view")
 
 TIMELINE = "robot_time"
 RRD_MAGIC = b"RRF2"  # an .rrd file's first bytes (Rerun's encoded stream header)
@@ -75,7 +75,7 @@ class RobotView(RobotTap):
         bus: can.BusABC | None = None,
         marker: MarkerConfig | None = None,
     ):
-        from confsm.vision import MarkerConfig
+        from confsm.envs.vision import MarkerConfig
 
         self.rec = rec
         self.marker = marker or MarkerConfig()
@@ -95,7 +95,7 @@ class RobotView(RobotTap):
     def _frame_cb(self, name: str) -> Callable[[Frame], None]:
         import rerun as rr
 
-        from confsm.vision import detect_marker
+        from confsm.envs.vision import detect_marker
 
         def on_frame(frame: Frame) -> None:
             img = np.asarray(frame.image)

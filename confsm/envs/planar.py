@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from confsm.config import ExperimentConfig, PlanarConfig
-from confsm.env import POSTURE, WORKSPACE, Environment, Transition
+from confsm.core.env import POSTURE, WORKSPACE, Environment, Transition
 
 # The name the planar arm's transitions had before `Transition` declared the joint positions (kept for callers).
 PostureTransition = Transition
@@ -43,7 +43,7 @@ def redundant_arm_config(n: int = 7, limit: float = 60.0, ratio: float = 3.0, no
 
 
 class PlanarArm(Environment):
-    """Implements `confsm.env.Environment` for one task (and `WorkspaceEnvironment` observed at the hand)."""
+    """Implements `confsm.core.env.Environment` for one task (and `WorkspaceEnvironment` observed at the hand)."""
 
     state_dim = 2
 

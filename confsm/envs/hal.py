@@ -15,9 +15,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from confsm.config import ExperimentConfig, TaskConfig
-from confsm.env import Environment, Transition
-from confsm.state_space import Distance, state_distance
-from confsm.vision import MarkerConfig, detect_marker
+from confsm.core.env import Environment, Transition
+from confsm.core.state_space import Distance, state_distance
+from confsm.envs.vision import MarkerConfig, detect_marker
 from drivers.camera import CameraSubscriber, frames_after
 from drivers.can.motion_control import MotionControl, MotionControlError, MotionNotConfirmed
 from drivers.clock import RobotTime
@@ -120,7 +120,7 @@ class FixatedState:
 
 
 class HalEnvironment(Environment):
-    """One task's motor group and state on the robot (implements `confsm.env.Environment`; no capabilities:
+    """One task's motor group and state on the robot (implements `confsm.core.env.Environment`; no capabilities:
     its transitions carry no posture)."""
 
     def __init__(

@@ -16,7 +16,7 @@ its own seed (`build_heldouts`, the `confsm heldout` command) and saved beside t
 A task whose state is joint angles moved by another task with a fixed goal (iCub reaching: the
 gaze, moved by fixation) is "settled" by it: while its held-out set is built (nothing is learned
 yet), a scripted `BroydenServo` of the settling task runs toward its goal after every command
-before the state is read. `confsm/metrics.py` measures the learned models on these sets.
+before the state is read. `confsm/evaluation/metrics.py` measures the learned models on these sets.
 
 A robot's set records what it was built on (`meta["built_on"]`: the robot's name and its simulator
 model, None on a real robot); a set is only used on that body (`foreign_heldout`: a simulator's set
@@ -36,14 +36,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from confsm.confidence import ConfidenceMap
 from confsm.config import ROBOT_ENVIRONMENTS
-from confsm.state_space import command_box, state_distance, tolerance, u_space_command
+from confsm.core.confidence import ConfidenceMap
+from confsm.core.state_space import command_box, state_distance, tolerance, u_space_command
 from drivers.config import ConfigError
 
 if TYPE_CHECKING:
     from confsm.config import ExperimentConfig, TaskConfig
-    from confsm.env import Environment
+    from confsm.core.env import Environment
     from drivers.robot import RobotConfig
 
 
@@ -79,7 +79,7 @@ class HeldOut:
         )
 
     def save(self, path: str | Path) -> None:
-        from confsm.store import atomic_write_bytes
+        from confsm.run.store import atomic_write_bytes
 
         arrays = {k: getattr(self, k) for k in ("states", "pred_s", "pred_u", "pred_ds", "start_q", "start_s")}
         arrays["targets"] = self.targets

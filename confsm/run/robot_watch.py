@@ -16,7 +16,7 @@ from collections.abc import Callable
 from types import FrameType
 from typing import Any
 
-from confsm import progress
+from confsm.run import progress
 from drivers.liveliness import LivelinessWatcher, alive_key, robots_alive
 
 ROBOT_SIDES = ("sim", "robot")  # the daemons that are the robot: the simulator, a real robot's side

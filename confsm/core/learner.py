@@ -12,7 +12,7 @@ Beyond the paper (issue #16), each a config option off by default: `network.cont
 conditions Phi and Psi on the joint positions (`ContextModels`, fed from the transitions' `q` and
 `q_next`, which an environment with the `POSTURE` capability gives); `confidence.control_error: outcome`
 scores control by the forward model's verdict on Psi's command; `exploration.mode: motor_babbling |
-goal_babbling` hands the task to the nearest-neighbour baselines of `confsm/baselines.py`. A run of
+goal_babbling` hands the task to the nearest-neighbour baselines of `confsm/core/baselines.py`. A run of
 either kind needs the postures, which the sample store does not keep: such a run is not resumable
 (`learn` raises after a resume)."""
 
@@ -24,14 +24,14 @@ import numpy as np
 import torch
 from numpy.typing import ArrayLike
 
-from confsm.baselines import BASELINE_MODES, NearestNeighbourModel, NNBaseline
-from confsm.confidence import ConfidenceMap, GlobalConfidence, normalised
 from confsm.config import NetworkConfig, TaskConfig
-from confsm.env import Environment, Transition
-from confsm.exploration import Choice, Explorer
-from confsm.mlp import Bounds, MLPBank, Scaler, SensorimotorModels, fit_with_retries, model_scalers
-from confsm.state_space import command_box, s_space_command
-from confsm.store import StepRecord
+from confsm.core.baselines import BASELINE_MODES, NearestNeighbourModel, NNBaseline
+from confsm.core.confidence import ConfidenceMap, GlobalConfidence, normalised
+from confsm.core.env import Environment, Transition
+from confsm.core.exploration import Choice, Explorer
+from confsm.core.mlp import Bounds, MLPBank, Scaler, SensorimotorModels, fit_with_retries, model_scalers
+from confsm.core.state_space import command_box, s_space_command
+from confsm.core.steps import StepRecord
 
 log = logging.getLogger(__name__)
 PHI, PSI = 0, 1

@@ -1,5 +1,5 @@
 """Held-out metrics: reaching error, prediction error and coverage, on data never used for training
-(the held-out sets of `confsm/heldout.py`).
+(the held-out sets of `confsm/evaluation/heldout.py`).
 
 Each epoch `HeldOutEvaluator` (made by `make_evaluators`) measures, per task:
 - reaching: from each start, `u = clip(Psi(s, s* - s), Du * G)` (the S-space command) in closed
@@ -16,7 +16,7 @@ gaze, moved by fixation) is "settled" by it: after every command, the settling t
 Evaluators are named per task in `evaluation.kind`, as environments are: a built-in (`heldout`:
 `HeldOutEvaluator`, `workspace`: `WorkspaceEvaluator`) or a `package.module:Class` subclassing
 `Evaluator`. What an evaluator needs of the environment it declares in `requires` (capabilities,
-`confsm.env`); one an environment cannot serve is refused at start (`check_evaluators`).
+`confsm.core.env`); one an environment cannot serve is refused at start (`check_evaluators`).
 """
 
 from __future__ import annotations
@@ -31,20 +31,20 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from confsm.confidence import ConfidenceMap
 from confsm.config import BUILTIN_EVALUATORS
-from confsm.env import CAPABILITIES, WORKSPACE, declared
-from confsm.heldout import HeldOut
-from confsm.progress import Progress
-from confsm.run_folder import eval_file, read_metrics
-from confsm.state_space import Distance, Model, command_box, s_space_command, state_distance, tolerance
+from confsm.core.confidence import ConfidenceMap
+from confsm.core.env import CAPABILITIES, WORKSPACE, declared
+from confsm.core.state_space import Distance, Model, command_box, s_space_command, state_distance, tolerance
+from confsm.evaluation.heldout import HeldOut
+from confsm.run.folder import eval_file, read_metrics
+from confsm.run.progress import Progress
 from drivers.config import ConfigError
 from drivers.robot import load_object
 
 if TYPE_CHECKING:
     from confsm.config import ExperimentConfig
-    from confsm.env import Environment, WorkspaceEnvironment
-    from confsm.learner import TaskLearner
+    from confsm.core.env import Environment, WorkspaceEnvironment
+    from confsm.core.learner import TaskLearner
 
 
 def closed_loop(
@@ -172,7 +172,7 @@ class Evaluator(ABC):
     the task's own; the values join the task's line of metrics.jsonl and the arm is moved back afterwards.
     A `package.module:Class` is built as `Class(cfg, envs)` (the experiment config, {task: Environment}).
 
-    `requires`: the capabilities (`confsm.env`) the environment of each task it evaluates must declare.
+    `requires`: the capabilities (`confsm.core.env`) the environment of each task it evaluates must declare.
     """
 
     requires: frozenset[str] = frozenset()
@@ -301,7 +301,7 @@ class HeldOutEvaluator(Evaluator):
         return out
 
     def _write(self, name: str, epoch: int, ho: HeldOut, learner: TaskLearner, trials: Trials | None) -> None:
-        from confsm.store import atomic_write_bytes
+        from confsm.run.store import atomic_write_bytes
 
         arrays = {"pred_s": ho.pred_s, "pred_ds": ho.pred_ds, "pred_hat": learner.models.predict(ho.pred_s, ho.pred_u)}
         if trials is not None:
@@ -321,7 +321,7 @@ class HeldOutEvaluator(Evaluator):
 
 class WorkspaceEvaluator(Evaluator):
     """Beyond the paper (issue #16): reaching over the whole workspace of an arm (the planar arm observed
-    at the hand), on environments with the `WORKSPACE` capability (`confsm.env.WorkspaceEnvironment`).
+    at the hand), on environments with the `WORKSPACE` capability (`confsm.core.env.WorkspaceEnvironment`).
 
     For each task with `evaluation.workspace_targets` > 0: that many targets uniform over the reachable
     workspace (`env.workspace_targets`, seeded by `evaluation.seed`), each reached from the rest posture
@@ -374,7 +374,7 @@ def evaluator_class(name: str, source: str = "", field: str = "evaluation.kind")
         expected = f"an evaluator: an importable 'package.module:Class' ({cause})"
         raise ConfigError(source, field, expected, name) from cause
     if not (isinstance(cls, type) and issubclass(cls, Evaluator)):
-        raise ConfigError(source, field, "a subclass of confsm.metrics.Evaluator", name)
+        raise ConfigError(source, field, "a subclass of confsm.evaluation.metrics.Evaluator", name)
     return cls
 
 
@@ -382,7 +382,7 @@ def check_evaluators(
     cfg: ExperimentConfig, declared_by: Callable[[str], tuple[str, frozenset[str]]], source: str = ""
 ) -> dict[str, type[Evaluator]]:
     """{name: class} of every evaluator the tasks name, in order of first use; an evaluator whose `requires`
-    the task's environment (`declared_by(task)`: its class name and capabilities, `confsm.env.declared`) does
+    the task's environment (`declared_by(task)`: its class name and capabilities, `confsm.core.env.declared`) does
     not declare is a ConfigError naming `source`, the task's `evaluation.kind` and the capability it lacks."""
     out: dict[str, type[Evaluator]] = {}
     for task, t in cfg.tasks.items():

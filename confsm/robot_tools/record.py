@@ -6,7 +6,7 @@ Every message is JSON with a JSON schema, so Foxglove Studio and `mcap` tools re
 | topic | schema | what |
 |---|---|---|
 | `/<robot>/cam/<name>/image` | `foxglove.RawImage` (`foxglove.CompressedImage` for JPEG) | camera frames |
-| `/<robot>/cam/<name>/marker` | `confsm.MarkerDetection` | `confsm.vision.detect_marker` on each frame |
+| `/<robot>/cam/<name>/marker` | `confsm.MarkerDetection` | `confsm.envs.vision.detect_marker` on each frame |
 | `/<robot>/clock` | `confsm.Clock` | the robot's clock ticks |
 | `/<robot>/can` | `confsm.CanFrame` | every CAN frame on the bus (id, data base64, robot-time stamp) |
 | `/<robot>/joints` | `confsm.JointState` | joint angles (deg) decoded from the cards' POSITION broadcasts |
@@ -41,11 +41,11 @@ from drivers.teardown import Closing
 if TYPE_CHECKING:
     import zenoh
 
-    from confsm.store import StepRecord
-    from confsm.vision import MarkerConfig
+    from confsm.core.steps import StepRecord
+    from confsm.envs.vision import MarkerConfig
     from drivers.robot import RobotConfig
 
-log = logging.getLogger("confsm.record")
+log = logging.getLogger("confsm.robot_tools.record")
 
 _TIME = {
     "type": "object",
@@ -306,7 +306,7 @@ class RobotRecorder(RobotTap):
             schema, msg = frame_message(name, frame)
             self.out.write(topic, schema, frame.stamp, msg, sequence=frame.seq)
             if self.marker is not None:
-                from confsm.vision import detect_marker
+                from confsm.envs.vision import detect_marker
 
                 d = detect_marker(np.asarray(frame.image), self.marker)
                 m: dict[str, Any] = {"timestamp": _time(frame.stamp), "frame_id": name, "found": d is not None}
@@ -350,7 +350,7 @@ def _vec(v: np.ndarray | None) -> list[float] | None:
 
 
 def step_message(rec: StepRecord) -> dict:
-    """A stored step (`confsm.store.StepRecord`) as a `confsm.LearnerStep` message."""
+    """A stored step (`confsm.run.store.StepRecord`) as a `confsm.LearnerStep` message."""
     return {
         "task": rec.task,
         "epoch": rec.epoch,

@@ -19,9 +19,9 @@ from typing import Any
 
 import numpy as np
 
-from confsm.env import Environment, Transition
-from confsm.hal_env import Fixation, past_limits
-from confsm.vision import Detection, MarkerConfig, detect_marker
+from confsm.core.env import Environment, Transition
+from confsm.envs.hal import Fixation, past_limits
+from confsm.envs.vision import Detection, MarkerConfig, detect_marker
 from drivers.config import from_dict
 from drivers.robot import RobotConfig, load_object, load_robot
 
@@ -29,7 +29,7 @@ DIRECT_ROBOT = "sim_bridge.direct:DirectRobot"  # the world, loaded by name
 
 
 class DirectThreads:
-    """`confsm.env.TaskThreads` and the robot clock of a direct robot: the tasks' threads run one at a
+    """`confsm.core.env.TaskThreads` and the robot clock of a direct robot: the tasks' threads run one at a
     time; when the running one waits, the ready one with the smallest key runs, and when none is
     ready the world advances to the earliest deadline (as a lockstep robot's `drivers.clock.Clock`)."""
 
@@ -146,7 +146,7 @@ class JointState:
 
 class FixatedState:
     """A joint state read only once another task's marker state is at its goal, as `fixation` says (as
-    confsm.hal_env.FixatedState)."""
+    confsm.envs.hal.FixatedState)."""
 
     def __init__(self, joints: JointState, marker: MarkerState, fixation: Fixation, threads: DirectThreads):
         self.joints, self.marker, self.fixation, self.threads = joints, marker, fixation, threads
@@ -164,7 +164,7 @@ class FixatedState:
 
 
 class DirectEnvironment(Environment):
-    """One task's motor group and state on the direct robot (implements `confsm.env.Environment`; no
+    """One task's motor group and state on the direct robot (implements `confsm.core.env.Environment`; no
     capabilities, as the HAL's)."""
 
     def __init__(self, task: Any, interval: float, robot: Any, state: Any, threads: DirectThreads):

@@ -22,7 +22,7 @@ import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
-from confsm.run_folder import read_confidence, read_config, read_metrics  # noqa: E402
+from confsm.run.folder import read_confidence, read_config, read_metrics  # noqa: E402
 
 
 def _load(run: Path) -> tuple[dict, list[dict], dict]:

@@ -19,9 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from confsm.confidence import ConfidenceMap
 from confsm.config import ExplorationConfig, MotorConfig
-from confsm.state_space import command_box, s_space_command, u_space_command
+from confsm.core.confidence import ConfidenceMap
+from confsm.core.state_space import command_box, s_space_command, u_space_command
 
 GoalGenerator = Callable[["Explorer", np.ndarray, ConfidenceMap], "tuple[np.ndarray, tuple[int, ...] | None] | None"]
 

@@ -3,7 +3,7 @@
 The sensorimotor model is a memory of (posture, hand point) pairs in a KD-tree (`scipy.spatial.cKDTree`):
 its inverse is the stored posture whose hand point is nearest the goal. It answers with an absolute
 posture, so the redundancy of the arm does not average the answer away (Rolf, Steil & Gienger 2010;
-Baranes & Oudeyer 2013). Both baselines run through the environment protocol (`confsm/env.py`): a
+Baranes & Oudeyer 2013). Both baselines run through the environment protocol (`confsm/core/env.py`): a
 posture is reached by the displacement `q* - q` from the current joint positions, clipped by the
 environment to the joint limits; the postures come from the environment's transitions (`Transition.q_next`:
 an environment with the `POSTURE` capability, checked at start).
@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from confsm.config import TaskConfig
-from confsm.env import Environment
+from confsm.core.env import Environment
 
 BASELINE_MODES = ("motor_babbling", "goal_babbling")
 

@@ -3,7 +3,7 @@
 An arm is a named variant of the experiment: a set of exploration overrides applied to every task
 (`ARMS`), or another experiment file. Each arm x seed is a separate process,
 `python -m confsm.cli run EXPERIMENT --out DIR/runs/<arm>/seed_<N> --set seed=N --set ...`, run `jobs`
-at a time (default 2: both cores; `confsm/runners.py`), or on a Dask distributed cluster
+at a time (default 2: both cores; `confsm/evaluation/runners.py`), or on a Dask distributed cluster
 (`--scheduler ADDRESS`: each run a task, its folder under `--out` on a path every worker shares;
 docs/deployment.md); a finished run is kept, a partial one resumed.
 Arms that share a seed share the network initialisation and the environment's seed, so seeds pair the arms.
@@ -18,7 +18,7 @@ Then, per task, into DIR:
 - a paired test at a fixed budget (the last epoch, or `--budget-epoch`): over seeds, the
   difference reference - arm of the final reaching error (and prediction error, coverage),
   with an exact sign-flip permutation test on the differences and on their signed ranks (the
-  exact Wilcoxon signed-rank test; `confsm/stats.py`); all 2^n sign patterns, so with n seeds the
+  exact Wilcoxon signed-rank test; `confsm/evaluation/stats.py`); all 2^n sign patterns, so with n seeds the
   smallest two-sided p is 2 / 2^n: 0.0625 for 5 seeds;
 - `compare.md` and `compare.json`, and a side-by-side report of each arm's first seed (`report/`).
 """
@@ -38,10 +38,10 @@ from typing import Any
 import numpy as np
 
 from confsm.compose import split_overrides
-from confsm.run_folder import CONFIG, read_config, read_metrics
-from confsm.runners import CliRunner, InProcessRunner, Runner, RunSpec, open_executor, run_one
-from confsm.state_space import state_unit
-from confsm.stats import aggregate, curve, samples_to_threshold, sign_flip_test
+from confsm.core.state_space import state_unit
+from confsm.evaluation.runners import CliRunner, InProcessRunner, Runner, RunSpec, open_executor, run_one
+from confsm.evaluation.stats import aggregate, curve, samples_to_threshold, sign_flip_test
+from confsm.run.folder import CONFIG, read_config, read_metrics
 from drivers.config import ConfigError
 
 # Exploration overrides per arm (applied to every task). `literal` is the paper's James rule as
@@ -59,7 +59,7 @@ ARMS: dict[str, dict[str, Any]] = {
     "least_confident_u_only": {**_LEAST, **_OFF, "score_only_u_space": True},
     "least_confident_skip_clipped": {**_LEAST, **_OFF, "skip_clipped": True},
     "least_confident_give_up": {**_LEAST, **_OFF, "give_up_after_clipped": 2},
-    # Beyond the paper (issue #16): the nearest-neighbour baselines of confsm/baselines.py (they need the
+    # Beyond the paper (issue #16): the nearest-neighbour baselines of confsm/core/baselines.py (they need the
     # task's joint_low/joint_high and an environment that reports postures: the arm7_*.yaml experiments).
     "motor_babbling": {"mode": "motor_babbling"},
     "goal_babbling": {"mode": "goal_babbling"},
@@ -132,9 +132,9 @@ def compare(
     """Run (or keep) every arm x seed, then write the curves, samples-to-threshold, tests and compare.md.
 
     `scheduler`: None, the runner's pool of `jobs`; else a Dask scheduler address, a `distributed.Client`
-    or any `concurrent.futures.Executor` (`confsm.runners.open_executor`)."""
+    or any `concurrent.futures.Executor` (`confsm.evaluation.runners.open_executor`)."""
     from confsm.config import load_experiment
-    from confsm.heldout import heldout_path
+    from confsm.evaluation.heldout import heldout_path
 
     runner = runner or CliRunner()
     out = Path(out)
@@ -311,7 +311,7 @@ def _f(v: float | None, digits: int = 3) -> str:
 
 
 def write_outputs(res: dict[str, Any], specs: Sequence[RunSpec], out: Path) -> None:
-    from confsm.report import write_report
+    from confsm.evaluation.report import write_report
 
     figs = _plot_curves(res, out)
     first = {}

@@ -1,15 +1,15 @@
 """The environment protocol: all the learner core knows about a robot.
 
 One environment serves one task (a motor group and its state). The HAL-backed robot
-(`confsm/hal_env.py`), the direct simulator (`confsm/direct_env.py`) and the numpy planar arm
-(`confsm/planar.py`) implement it; so can a user's own arm (docs/adding-an-environment.md).
+(`confsm/envs/hal.py`), the direct simulator (`confsm/envs/direct.py`) and the numpy planar arm
+(`confsm/envs/planar.py`) implement it; so can a user's own arm (docs/adding-an-environment.md).
 
 What an environment offers beyond the protocol's methods it declares in `capabilities` (checked at
 start against the options and evaluators a run uses, `confsm.compose.check_environments`):
 - `POSTURE`: its transitions carry the joint positions `q` and `q_next`, which the posture-conditioned
   models, `memory_start`, `episode_steps` and the nearest-neighbour baselines read;
 - `WORKSPACE`: it implements `WorkspaceEnvironment` (`workspace_targets`, `project`, `home`), which the
-  workspace evaluator (`confsm.metrics.WorkspaceEvaluator`) needs.
+  workspace evaluator (`confsm.evaluation.metrics.WorkspaceEvaluator`) needs.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The one process writing a run folder (`confsm/run_folder.py` names its files): the lock, the config,
+"""The one process writing a run folder (`confsm/run/folder.py` names its files): the lock, the config,
 the checkpoints and the world states beside them, `metrics.jsonl` and `confidence.npz`.
 
 `RunFolder.open` takes the folder's lock (a second process resuming the same run would interleave
@@ -20,7 +20,7 @@ import numpy as np
 import yaml
 
 from confsm.config import ExperimentConfig
-from confsm.run_folder import (
+from confsm.run.folder import (
     CHECKPOINTS,
     CONFIDENCE,
     CONFIG,
@@ -32,7 +32,7 @@ from confsm.run_folder import (
     same_run,
     world_file,
 )
-from confsm.store import (
+from confsm.run.store import (
     SampleStore,
     atomic_write_bytes,
     checkpoint_path,

@@ -1,7 +1,7 @@
-"""A run folder's file names, and the readers of what a run wrote there (`confsm/run_writer.py` writes them).
+"""A run folder's file names, and the readers of what a run wrote there (`confsm/run/writer.py` writes them).
 
 - `config.yaml` (`CONFIG`): the experiment config the run used;
-- `samples.sqlite` (`STORE`): every step (`confsm/store.py`);
+- `samples.sqlite` (`STORE`): every step (`confsm/run/store.py`);
 - `checkpoints/` (`CHECKPOINTS`): `epoch_NNN.pt`, one per epoch, and beside each the world state the robot
   side gave then (`epoch_NNN.world`, `world_file`; a simulator's, none for a real robot);
 - `metrics.jsonl` (`METRICS`): one JSON object per epoch;

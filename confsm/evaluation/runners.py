@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from confsm.compose import open_environments, split_overrides
-from confsm.run_folder import CHECKPOINTS, STORE, read_metrics
+from confsm.run.folder import CHECKPOINTS, STORE, read_metrics
 
 if TYPE_CHECKING:
     from confsm.config import ExperimentConfig
@@ -54,7 +54,7 @@ class RunSpec:
 
     def state(self) -> str:
         """ "done" (metrics up to the last epoch), "partial" (a checkpoint to resume from) or "new"."""
-        from confsm.store import latest_checkpoint
+        from confsm.run.store import latest_checkpoint
 
         lines = read_metrics(self.out, missing_ok=True)
         if lines and lines[-1]["epoch"] >= self.config().total_epochs:
@@ -155,7 +155,7 @@ class InProcessRunner:
     @staticmethod
     def heldout(experiment: Path, overrides: list[str], log: Path) -> None:
         from confsm.config import load_experiment
-        from confsm.heldout import write_heldouts
+        from confsm.evaluation.heldout import write_heldouts
 
         exp_over, robot_over = split_overrides(list(overrides))
         cfg = load_experiment(experiment, exp_over)
@@ -165,9 +165,9 @@ class InProcessRunner:
 
     @staticmethod
     def run(spec: RunSpec) -> None:
-        from confsm.experiment import run_experiment
-        from confsm.heldout import load_heldouts
-        from confsm.metrics import make_evaluators
+        from confsm.evaluation.heldout import load_heldouts
+        from confsm.evaluation.metrics import make_evaluators
+        from confsm.run.experiment import run_experiment
 
         cfg = spec.config()
         with contextlib.ExitStack() as stack:
