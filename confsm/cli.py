@@ -12,8 +12,9 @@
 Exit status: 0 done; 2 a config or run-folder error, a missing file or a missing extra (one line naming
 the file and the field, or the extra to install; nothing started); 3 the robot side is gone
 (`on_robot_lost: exit`, or none came up: `--resume` continues the run; `record`: nothing received);
-130 / 143 stopped by SIGINT / SIGTERM, in one line saying what was kept (`main` handles both itself, also
-in a background job of a script, which inherits SIGINT ignored).
+1 a robot side that failed, or a run whose training diverged (`network.diverged_fits_stop`); 130 / 143
+stopped by SIGINT / SIGTERM, in one line saying what was kept (`main` handles both itself, also in a
+background job of a script, which inherits SIGINT ignored).
 
 A run folder stands alone: its `config.yaml` names `robot.yaml` beside it (the robot config with every
 override applied) and the held-out sets by absolute path, so `confsm run RUN/config.yaml --out NEW`
@@ -24,32 +25,21 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
+import errno
+import gc
 import importlib
 import logging
+import os
 import signal
+import sqlite3
 import sys
 import threading
-import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
-from confsm.compose import (
-    check_host,
-    find_heldouts,
-    learner_zenoh,
-    load_experiment_args,
-    open_environments,
-    resolve_robot,
-    robot_dict,
-    start_robot_side,
-)
 from confsm.run import progress
-from confsm.run.folder import RunFolderError
-from confsm.run.robot_watch import EXIT_ROBOT_LOST, RobotLost
-from drivers.can.bus import BusOpenError
-from drivers.config import ConfigError
-from drivers.extras import extra_for
-from drivers.robot import RobotConfig, load_robot
 from drivers.teardown import stop_on_signals
 
 if TYPE_CHECKING:
@@ -57,9 +47,9 @@ if TYPE_CHECKING:
 
     import zenoh
 
-    from confsm.config import ExperimentConfig
     from confsm.robot_tools.record import McapLog
     from drivers.liveliness import LivelinessWatcher
+    from drivers.robot import RobotConfig
 
 log = logging.getLogger("confsm")
 
@@ -116,14 +106,18 @@ def watch_clients(session: zenoh.Session, robot: str, own: str = "sim") -> Livel
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
+    from drivers.robot import load_robot
+
     robot_cfg = load_robot(args.robot, args.set)
     if robot_cfg.sim and "sync" not in robot_cfg.sim:  # free for loggers and viewers, lockstep for learners
-        robot_cfg = load_robot(args.robot, [*args.set, "sim.sync=auto"])
+        robot_cfg = dataclasses.replace(robot_cfg, sim={**robot_cfg.sim, "sync": "auto"})
     return serve_robot_side(robot_cfg, f"confsm sim: {robot_cfg.name} up ({robot_cfg.driver}, bus {robot_cfg.can.bus})")
 
 
 def serve_robot_side(robot_cfg: RobotConfig, up: str) -> int:
     """Start the robot side, say `up`, log learners coming and going, and run until SIGINT or SIGTERM."""
+    from confsm.compose import start_robot_side
+
     stop = stop_on_signals()
     driver = start_robot_side(robot_cfg)
     print(up, flush=True)
@@ -146,7 +140,7 @@ REAL_DRIVER = "drivers.real:RealRobot"  # `confsm robot`'s driver when a robot c
 def cmd_robot(args: argparse.Namespace) -> int:
     """A real robot's side: wall-clock time, liveliness and OpenCV cameras (`drivers/real.py`); the joints
     are real control cards on the configured bus, so nothing runs for them here."""
-    import dataclasses
+    from drivers.robot import load_robot
 
     robot_cfg = load_robot(args.robot, args.set)
     if not robot_cfg.driver:
@@ -156,45 +150,21 @@ def cmd_robot(args: argparse.Namespace) -> int:
     return serve_robot_side(robot_cfg, f"confsm robot: {up}")
 
 
-ROBOT_FILE = "robot.yaml"  # the resolved robot config beside a run folder's config.yaml
-
-
-def standalone(exp: ExperimentConfig, exp_path: Path, robot: RobotConfig | None) -> ExperimentConfig:
-    """The experiment config as a run folder keeps it: the robot is `robot.yaml` beside it (every
-    override applied there) and the held-out sets are named by absolute path."""
-    import dataclasses
-
-    from confsm.evaluation.heldout import heldout_path
-
-    tasks = {}
-    for name, task in exp.tasks.items():
-        path = heldout_path(exp, exp_path, name)
-        if path.exists():
-            task = dataclasses.replace(
-                task, evaluation=dataclasses.replace(task.evaluation, heldout=str(path.resolve()))
-            )
-        tasks[name] = task
-    changes: dict = {"tasks": tasks}
-    if robot is not None:
-        changes.update(robot=ROBOT_FILE, robot_overrides=[])
-    return dataclasses.replace(exp, **changes)
-
-
-def default_out(name: str) -> Path:
-    return Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
-
-
-def same_config(path: Path, cfg: ExperimentConfig) -> bool:
-    """Whether the run folder's config.yaml is `cfg` but for what a resume may change (`epochs`, ...)."""
-    import yaml
-
-    from confsm.run.folder import same_run
-    from drivers import config as _config
-
-    return same_run(yaml.safe_load(path.read_text())) == same_run(_config.to_dict(cfg))
-
-
 def run_learner(args: argparse.Namespace, embedded: bool) -> int:
+    from confsm.compose import (
+        find_heldouts,
+        load_experiment_args,
+        open_environments,
+        resolve_robot,
+        robot_dict,
+        standalone,
+    )
+    from confsm.core.errors import TrainingDiverged
+    from confsm.evaluation.metrics import make_evaluators
+    from confsm.run.folder import CONFIG, ROBOT, STORE, default_out, same_config, saved_world
+    from confsm.run.robot_watch import EXIT_ROBOT_LOST, RobotLost
+    from drivers.config import ConfigError
+
     exp_path, exp, robot_over = load_experiment_args(args)
     args.out = args.out or str(default_out(exp.name))  # named in the line of an interrupt (`stopped_at`)
     out = Path(args.out)
@@ -202,8 +172,8 @@ def run_learner(args: argparse.Namespace, embedded: bool) -> int:
     print(f"confsm: {exp.name}: starting the {what}, run folder {out}", file=sys.stderr, flush=True)
     if args.resume and not out.exists():
         raise ConfigError(str(out), "--out", "an existing run folder to resume", str(out))
-    from confsm.evaluation.metrics import make_evaluators
-    from confsm.run.folder import CONFIG, STORE, saved_world
+    if out.exists() and not out.is_dir():
+        raise ConfigError(str(out), "--out", "a run folder (a directory), not a file", str(out))
 
     robot = resolve_robot(exp, exp_path, robot_over, embedded)
     kept = standalone(exp, exp_path, robot)
@@ -213,18 +183,17 @@ def run_learner(args: argparse.Namespace, embedded: bool) -> int:
         import yaml
 
         out.mkdir(parents=True, exist_ok=True)
-        (out / ROBOT_FILE).write_text(yaml.safe_dump(robot_dict(robot), sort_keys=False))
+        (out / ROBOT).write_text(yaml.safe_dump(robot_dict(robot), sort_keys=False))
     heldouts = find_heldouts(exp, exp_path, robot)
-    say = progress.say if not getattr(args, "quiet", False) else None
     resume = args.resume
     while True:
         try:
             with contextlib.ExitStack() as stack:
                 world_state = saved_world(out) if resume else None  # the world the last checkpoint saw
-                envs, threads = open_environments(exp, exp_path, robot_over, embedded, stack, world_state)
+                envs = open_environments(exp, exp_path, robot_over, embedded, stack, world_state, robot)
                 where = f"robot {robot.name} connected" if robot is not None else f"{exp.environment} environment up"
                 print(f"confsm: {where}, task(s) {', '.join(envs)}", file=sys.stderr, flush=True)
-                evaluators = make_evaluators(exp, heldouts, envs, out, progress=say)
+                evaluators = make_evaluators(exp, heldouts, envs, out, progress=progress.say)
                 if args.record:
                     _start_record(args.record, robot, stack, out / STORE)
                 if args.view:
@@ -236,12 +205,21 @@ def run_learner(args: argparse.Namespace, embedded: bool) -> int:
                     stack.callback(view.close)
                 from confsm.run.experiment import run_experiment  # torch: seconds, after the robot was found
 
-                watch = getattr(envs, "watch", None)
-                world = getattr(envs, "world", None)
                 run_experiment(
-                    kept, envs, out, resume=resume, evaluators=evaluators, threads=threads, robot=watch, world=world
+                    kept,
+                    envs,
+                    out,
+                    resume=resume,
+                    evaluators=evaluators,
+                    threads=envs.threads,
+                    robot=envs.watch,
+                    world=envs.world,
+                    while_running=frozen_gc,
                 )
             break
+        except TrainingDiverged as e:
+            progress.say(str(e))
+            return 1
         except RobotLost as e:
             if not e.said:
                 progress.say(str(e))
@@ -284,38 +262,11 @@ def _finish_record(out: McapLog, store_path: Path) -> None:
     print(f"confsm: recorded {out.path} ({out.path.stat().st_size} bytes: {counts})", flush=True)
 
 
-def stopped_at(out: Path) -> str:
-    """The line of an interrupted run or learner: the last step committed to its store in `out`, else its
-    last checkpoint (read without torch: a signal may come before the learner imported it)."""
-    import sqlite3
-
-    from confsm.run.folder import CHECKPOINT_GLOB, CHECKPOINTS, STORE
-
-    if not out.exists():
-        return f"confsm: interrupted before the run folder {out} was made; nothing to resume"
-    found = sorted((out / CHECKPOINTS).glob(CHECKPOINT_GLOB))
-    saved = int(found[-1].stem.rsplit("_", 1)[1]) if found else None
-    last = None
-    if (out / STORE).exists():
-        try:
-            db = sqlite3.connect(f"file:{out / STORE}?mode=ro", uri=True, timeout=5)
-            try:
-                last = db.execute("SELECT epoch, step FROM samples ORDER BY id DESC LIMIT 1").fetchone()
-            finally:
-                db.close()
-        except sqlite3.Error:
-            pass  # a store the signal caught being made holds no step
-    resume = f"--resume continues it (run folder {out})"
-    if last is not None and (saved is None or last[0] > saved):
-        return f"confsm: interrupted after epoch {last[0]}, step {last[1] + 1}; {resume}"
-    if saved is not None:
-        return f"confsm: interrupted after epoch {saved}; {resume}"
-    return f"confsm: interrupted before epoch 0 was saved; --resume starts it again (run folder {out})"
-
-
 def interrupted_line(command: str, args: argparse.Namespace | None) -> str:
     """What `command` says when a signal stopped it (record, replay and view say it themselves)."""
-    out = getattr(args, "out", None)
+    from confsm.run.folder import stopped_at
+
+    out = vars(args).get("out") if args is not None else None  # not every command has --out
     if command in ("run", "learn"):
         return stopped_at(Path(out)) if out else "confsm: interrupted before the run started; nothing to resume"
     if command == "compare" and out:
@@ -327,23 +278,41 @@ def _counts(counts: dict[str, int]) -> str:
     return ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
 
 
-def cmd_record(args: argparse.Namespace) -> int:
-    from confsm.envs.vision import MarkerConfig
-    from confsm.robot_tools.record import NothingReceived, record_robot
+@contextlib.contextmanager
+def robot_link(robot: RobotConfig) -> Iterator[tuple[Any, Any]]:
+    """(session, bus): a Zenoh session connected to where the robot's side listens and a node on its CAN bus,
+    for the robot tools (record, view); closed after the block."""
+    from confsm.compose import learner_zenoh
     from drivers.can.bus import make_bus
     from drivers.zenoh_session import open_session
 
+    session = open_session(learner_zenoh(robot.zenoh))
+    try:
+        bus = make_bus(robot.can.bus)
+        try:
+            yield session, bus
+        finally:
+            bus.shutdown()
+    finally:
+        session.close()
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from confsm.compose import learner_zenoh
+    from confsm.envs.vision import MarkerConfig
+    from confsm.robot_tools.record import NothingReceived, record_robot
+    from confsm.run.robot_watch import EXIT_ROBOT_LOST
+    from drivers.robot import load_robot
+
     robot = load_robot(args.robot, args.set)
     stop = stop_on_signals()  # from here a signal ends the recording, which closes its file
-    zenoh_cfg = learner_zenoh(robot.zenoh)
-    session = open_session(zenoh_cfg)
-    bus = make_bus(robot.can.bus)
+    until = "Ctrl-C ends" if args.duration is None else f"for {args.duration:g} s"
     try:
-        until = "Ctrl-C ends" if args.duration is None else f"for {args.duration:g} s"
-        progress.say(f"confsm record: {robot.name} to {args.out} ({until})")
-        counts = record_robot(robot, args.out, args.duration, session, bus, MarkerConfig(), stop)
+        with robot_link(robot) as (session, bus):
+            progress.say(f"confsm record: {robot.name} to {args.out} ({until})")
+            counts = record_robot(robot, args.out, args.duration, session, bus, MarkerConfig(), stop)
     except NothingReceived as e:
-        where = ", ".join(zenoh_cfg.connect) or "the local Zenoh network"
+        where = ", ".join(learner_zenoh(robot.zenoh).connect) or "the local Zenoh network"
         bus_cfg = robot.can.bus
         progress.say(
             f"confsm record: nothing received from robot {robot.name} on {where} and CAN bus "
@@ -351,9 +320,6 @@ def cmd_record(args: argparse.Namespace) -> int:
             "no file written"
         )
         return EXIT_ROBOT_LOST
-    finally:
-        bus.shutdown()
-        session.close()
     size = Path(args.out).stat().st_size
     if stop.signum:
         progress.say(f"confsm record: interrupted; wrote {args.out} ({sum(counts.values())} messages, {size} bytes)")
@@ -365,9 +331,12 @@ def cmd_record(args: argparse.Namespace) -> int:
 def cmd_replay(args: argparse.Namespace) -> int:
     from mcap.exceptions import McapError
 
+    from confsm.compose import check_host, robot_dict
     from confsm.robot_tools.record import read_robot_config, replay
     from drivers import config as _config
     from drivers.can.bus import make_bus
+    from drivers.config import ConfigError
+    from drivers.robot import RobotConfig
     from drivers.zenoh_session import open_session
 
     if not Path(args.file).is_file():
@@ -405,23 +374,17 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def cmd_view(args: argparse.Namespace) -> int:
     from confsm.robot_tools.view import RobotView, close_stream, open_stream
-    from drivers.can.bus import make_bus
-    from drivers.zenoh_session import open_session
+    from drivers.robot import load_robot
 
     robot = load_robot(args.robot, args.set)
     stop = stop_on_signals()  # from here a signal ends the view, which closes its stream
-    session = open_session(learner_zenoh(robot.zenoh))
-    bus = make_bus(robot.can.bus)
-    try:
+    with robot_link(robot) as (session, bus):
         rec = open_stream(f"confsm-{robot.name}", args.save)
         with RobotView(rec, robot, session, bus) as view:
             until = "Ctrl-C ends" if args.duration is None else f"for {args.duration:g} s"
             progress.say(f"confsm view: {robot.name} ({until})")
             stop.wait(args.duration)
         close_stream(rec)
-    finally:
-        bus.shutdown()
-        session.close()
     if stop.signum:
         progress.say(f"confsm view: interrupted; logged {_counts(view.counts)}")
         return 128 + stop.signum
@@ -430,11 +393,12 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 
 def cmd_heldout(args: argparse.Namespace) -> int:
+    from confsm.compose import load_experiment_args, open_environments
     from confsm.evaluation.heldout import write_heldouts
 
     exp_path, exp, robot_over = load_experiment_args(args)
     with contextlib.ExitStack() as stack:
-        envs, _ = open_environments(exp, exp_path, robot_over, True, stack)
+        envs = open_environments(exp, exp_path, robot_over, True, stack)
         for path in write_heldouts(exp, exp_path, envs, progress=lambda m: print(m, file=sys.stderr, flush=True)):
             print(f"confsm: held-out set {path}", flush=True)
     return 0
@@ -524,11 +488,31 @@ def build_parser(full: bool = True) -> argparse.ArgumentParser:
 # with the default 5 ms switch interval each release can cost it a whole interval whenever another
 # thread is busy (measured: mj_step 2.9 us alone, 1.7 ms beside a busy thread, 8 us at 0.1 ms).
 SWITCH_INTERVAL = 0.0002
+# How a simulator that a command starts in this process renders: as `python -m sim_bridge.daemon` does (its
+# `RENDERING` says why), chosen before anything imports MuJoCo (it picks its OpenGL backend at import).
+RENDERING = {"MUJOCO_GL": "egl", "LP_NUM_THREADS": "0"}
+
+
+@contextlib.contextmanager
+def frozen_gc() -> Iterator[None]:
+    """A run's `while_running` (`confsm.run.experiment.run_experiment`): what is alive once the run is set up
+    (modules, torch, the robot's drivers) lives as long as the run, so the collector's full passes skip it
+    (0.8 s of GC in the 28 s main job, 0.1 s frozen)."""
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run one command; every failure a user can cause is one line on stderr and an exit status (above)."""
+    """Run one command; every failure a user can cause is one line on stderr and an exit status (above).
+
+    The process's choices are the command line's, made here: the switch interval, the rendering, the signal
+    handlers (and, for a run, the frozen collector `run_learner` hands it: `frozen_gc`)."""
     sys.setswitchinterval(SWITCH_INTERVAL)
+    for name, value in RENDERING.items():
+        os.environ.setdefault(name, value)
     # Handlers of our own, installed first: a job started with `&` by a script inherits SIGINT ignored (it
     # would run on), and Python's default makes Ctrl-C a KeyboardInterrupt traceback.
     _raised.clear()
@@ -547,18 +531,43 @@ def main(argv: list[str] | None = None) -> int:
     except Interrupted as e:
         progress.say(interrupted_line(command, args))
         return 128 + e.signum
-    except ConfigError as e:
-        progress.say(f"confsm: config error: {e}")
+    except Exception as e:
+        line = user_error(e, command)
+        if line is None:
+            raise  # not a failure a user can cause: a bug or a broken install, its traceback says more
+        progress.say(line)
         return 2
-    except (RunFolderError, BusOpenError) as e:
-        progress.say(f"confsm: {e}")
-        return 2
-    except ModuleNotFoundError as e:
-        extra = extra_for(e)
-        if extra is None:
-            raise  # not a module of an extra: a broken install, its traceback says more
-        progress.say(f"confsm: {command} needs the [{extra}] extra ({e}): pip install 'confsm[{extra}]'")
-        return 2
+
+
+# OSErrors of the disk and the folders a command writes: one line, not a traceback
+USER_ERRNOS = frozenset(
+    {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EACCES, errno.EPERM, errno.EROFS}
+    | {errno.ENOTDIR, errno.EISDIR, errno.EEXIST, errno.ENOENT}
+)
+
+
+def user_error(e: Exception, command: str) -> str | None:
+    """The one line of a failure a user can cause (a config, a run folder, a bus that does not open, a missing
+    extra), else None. The error types are imported here, not at start: `confsm --help` stays fast."""
+    from confsm.run.folder import RunFolderError
+    from drivers.can.bus import BusOpenError
+    from drivers.config import ConfigError
+    from drivers.extras import extra_for
+
+    if isinstance(e, ConfigError):
+        return f"confsm: config error: {e}"
+    if isinstance(e, (RunFolderError, BusOpenError)):
+        return f"confsm: {e}"
+    if isinstance(e, OSError) and e.errno in USER_ERRNOS:  # the disk, the folder: what a user can mend
+        return f"confsm: {command}: {e.strerror}: {e.filename}" if e.filename else f"confsm: {command}: {e}"
+    if isinstance(e, sqlite3.OperationalError) and any(
+        w in str(e) for w in ("full", "disk I/O", "readonly", "unable to open")
+    ):
+        return f"confsm: {command}: the sample store: {e} (every step stored before it is kept: --resume continues)"
+    extra = extra_for(e) if isinstance(e, ModuleNotFoundError) else None
+    if extra is None:
+        return None
+    return f"confsm: {command} needs the [{extra}] extra ({e}): pip install 'confsm[{extra}]'"
 
 
 if __name__ == "__main__":

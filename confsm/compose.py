@@ -24,23 +24,23 @@ from confsm.config import (
     environment_entry_points,
     load_experiment,
 )
-from confsm.core.env import CAPABILITIES, Environment, FreeThreads, TaskThreads, declared
+from confsm.core.env import CAPABILITIES, Environment, Environments, declared
+from confsm.run.folder import ROBOT
 from confsm.run.robot_watch import RobotWatch
-from drivers.clock import Clock
 from drivers.config import ConfigError
-from drivers.robot import RobotConfig, load_object, load_robot
+from drivers.robot import RobotConfig, RobotSide, load_object, load_robot
 from drivers.zenoh_session import ZenohConfig, open_session
 
 log = logging.getLogger("confsm")
 
 
-def start_robot_side(robot_cfg: RobotConfig, session: Any = None) -> Any:
+def start_robot_side(robot_cfg: RobotConfig, session: Any = None) -> RobotSide:
     """Construct and start the robot driver named in the robot config (without a `session`, the driver
     opens its own, listening on the config's Zenoh endpoints: they are checked free first)."""
     if not robot_cfg.driver:
         raise ConfigError("", "driver", "a robot driver 'module:attr' for a simulated robot", None)
     check_host(robot_cfg, listen=session is None)
-    driver = load_object(robot_cfg.driver)(robot_cfg, session=session)
+    driver: RobotSide = load_object(robot_cfg.driver)(robot_cfg, session=session)
     driver.start()
     return driver
 
@@ -162,50 +162,50 @@ def open_environments(
     embedded: bool,
     stack: contextlib.ExitStack,
     world_state: bytes | None = None,
-) -> tuple[dict[str, Environment], TaskThreads]:
-    """One environment per task, and how their threads share the robot (`TaskThreads`); closed with `stack`.
+    robot: RobotConfig | None = None,
+) -> Environments:
+    """One environment per task (`confsm.core.env.Environments`: with how their threads share the robot, the
+    watch on the robot side and its world); closed with `stack`.
 
     `exp.environment` names them: `robot` (the HAL, `open_robot`), `planar` (the numpy arm), or a factory
     loaded by name like a python-can interface: a built-in alias (`direct`), an entry point of the group
     `confsm.environments`, or `package.module:Class` importable from `sys.path` (the user's PYTHONPATH; a
     run folder's config.yaml names it the same way). The factory is called as `factory(exp, exp_path)`
     (`robot_overrides` and `--set robot.X=V` come in `exp.robot_overrides`) and returns a mapping
-    {task: Environment}; the mapping's `close()` (else each environment's) runs with `stack`, and its
-    `threads` attribute, if any, is the `TaskThreads` (else `FreeThreads`). What the tasks' options and
+    {task: Environment}, or an `Environments` that declares its threads and its `close()` (which runs with
+    `stack`). What the tasks' options and
     evaluators need of their environments is checked before anything moves (`check_environments`; for the
     HAL, whose capabilities are its class's, before the robot side starts or a board goes to position mode).
     `world_state` (a resume's, `confsm.run.folder.saved_world`) is loaded into a robot's world before the
-    learner connects to it (`open_robot`).
+    learner connects to it (`open_robot`). `robot` is the robot config `resolve_robot` gave for these
+    arguments, where the caller has it already.
     """
     if exp.environment == "robot":
         from confsm.envs.hal import HalEnvironment
 
         check_capabilities(exp, exp_path, lambda _: declared(HalEnvironment))
-        return open_robot(resolve_robot(exp, exp_path, robot_over, embedded), exp, embedded, stack, world_state)
+        robot = robot or resolve_robot(exp, exp_path, robot_over, embedded)
+        return open_robot(robot, exp, embedded, stack, world_state)
     if exp.environment == "planar":
         from confsm.envs.planar import make_planar_envs
 
-        envs, threads = make_planar_envs(exp), FreeThreads()
+        envs = Environments(make_planar_envs(exp))
     else:
-        envs, threads = open_factory(exp, exp_path, robot_over, stack)
+        envs = open_factory(exp, exp_path, robot_over, stack)
     check_environments(exp, exp_path, envs)
-    return envs, threads
+    return envs
 
 
 def open_factory(
     exp: ExperimentConfig, exp_path: Path, robot_over: list[str], stack: contextlib.ExitStack
-) -> tuple[dict[str, Environment], TaskThreads]:
+) -> Environments:
     """The environments of the factory `exp.environment` names (`open_environments`)."""
     factory = load_environment_factory(exp.environment, exp_path)
     if robot_over:
         exp = dataclasses.replace(exp, robot_overrides=[*exp.robot_overrides, *robot_over])
-    envs = factory(exp, exp_path)
-    close = getattr(envs, "close", None)
-    if callable(close):
-        stack.callback(close)
-    else:
-        for env in envs.values():
-            stack.callback(env.close)
+    made = factory(exp, exp_path)
+    envs = made if isinstance(made, Environments) else Environments(made)
+    stack.callback(envs.close)
     missing = sorted(set(exp.tasks) - set(envs))
     if missing:
         raise ConfigError(
@@ -214,7 +214,9 @@ def open_factory(
             f"a factory giving every task an environment (no {missing})",
             exp.environment,
         )
-    return {name: envs[name] for name in exp.tasks}, getattr(envs, "threads", None) or FreeThreads()
+    if set(envs) == set(exp.tasks):
+        return envs
+    return Environments({name: envs[name] for name in exp.tasks}, envs.threads, envs.watch, envs.world)
 
 
 def check_environments(exp: ExperimentConfig, exp_path: Path, envs: Mapping[str, Any]) -> None:
@@ -264,11 +266,10 @@ def resolve_robot(exp: ExperimentConfig, exp_path: Path, robot_over: list[str], 
     environment factory without `robot:`)."""
     if exp.environment == "planar" or exp.robot is None:
         return None
-    overrides = [*exp.robot_overrides, *robot_over]
-    robot = load_robot(exp_path.parent / exp.robot, overrides)
+    robot = load_robot(exp_path.parent / exp.robot, [*exp.robot_overrides, *robot_over])
     if embedded and robot.sim and "sync" not in robot.sim:
         # Embedded runs default to lockstep with the simulator: the same seed gives the same run.
-        robot = load_robot(exp_path.parent / exp.robot, [*overrides, "sim.sync=lockstep"])
+        robot = dataclasses.replace(robot, sim={**robot.sim, "sync": "lockstep"})
     check_tasks(exp, exp_path, robot)
     check_host(robot, listen=False)
     return robot
@@ -326,9 +327,9 @@ def open_robot(
     embedded: bool,
     stack: contextlib.ExitStack,
     world_state: bytes | None = None,
-) -> tuple[dict[str, Environment], Clock]:
-    """Connect to the robot (starting its side first when embedded): one environment per task and the
-    robot's clock, which schedules the task threads; everything closes with `stack`.
+) -> Environments:
+    """Connect to the robot (starting its side first when embedded): one environment per task, the robot's
+    clock scheduling their threads, the watch on its side and its world; everything closes with `stack`.
 
     The robot client's life cycle is explicit (`drivers.robot_client`): connect (session, bus, the clock's
     first tick), configure (a MotionControl per part the tasks use, boards discovered), activate (position
@@ -364,18 +365,29 @@ def open_robot(
         world.load(world_state)  # armed before the clock attaches: the world starts this learner from it
     client = RobotClient(robot, session=session, timeouts=timeouts)
     stack.callback(client.close)
+    watch.cancels(client)  # once the robot is lost, every wait in its time raises RobotLost (connecting too)
     client.connect()
     parts = HalRobot.parts(exp)
     client.configure(parts)
     client.activate(parts)
     hal = HalRobot(client)
-    return RobotEnvironments({name: hal.environment(exp, name) for name in exp.tasks}, watch, world), client.clock
+    return Environments({name: hal.environment(exp, name) for name in exp.tasks}, client.clock, watch, world)
 
 
-class RobotEnvironments(dict):
-    """{task: Environment} on one robot, with the `RobotWatch` on its side (`watch`) and its world (`world`,
-    a `confsm.run.resume.SimWorld`: the state saved with each checkpoint)."""
+def standalone(exp: ExperimentConfig, exp_path: Path, robot: RobotConfig | None) -> ExperimentConfig:
+    """The experiment config as a run folder keeps it: the robot is `robot.yaml` beside it (every
+    override applied there) and the held-out sets are named by absolute path."""
+    from confsm.evaluation.heldout import heldout_path
 
-    def __init__(self, envs: dict[str, Environment], watch: RobotWatch, world: Any):
-        super().__init__(envs)
-        self.watch, self.world = watch, world
+    tasks = {}
+    for name, task in exp.tasks.items():
+        path = heldout_path(exp, exp_path, name)
+        if path.exists():
+            task = dataclasses.replace(
+                task, evaluation=dataclasses.replace(task.evaluation, heldout=str(path.resolve()))
+            )
+        tasks[name] = task
+    changes: dict = {"tasks": tasks}
+    if robot is not None:
+        changes.update(robot=ROBOT, robot_overrides=[])
+    return dataclasses.replace(exp, **changes)

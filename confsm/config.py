@@ -85,10 +85,13 @@ class NetworkConfig:
     # Our choice: a fit that diverges to NaN is redone at half the rate, up to this many times
     # (`SensorimotorModels.fit`); 0 keeps the paper's eta whatever happens.
     divergence_retries: int = 4
+    # A run stops (exit 1) after this many fits in a row that diverged at every rate (weights left as
+    # they were): learning has stopped, going on would only store samples. 0: never stop.
+    diverged_fits_stop: int = 3
 
     def validate(self) -> None:
-        if self.hidden < 1 or self.batch_size < 1 or self.divergence_retries < 0:
-            raise ValueError("hidden >= 1, batch_size >= 1 and divergence_retries >= 0")
+        if self.hidden < 1 or self.batch_size < 1 or self.divergence_retries < 0 or self.diverged_fits_stop < 0:
+            raise ValueError("hidden >= 1, batch_size >= 1, divergence_retries >= 0 and diverged_fits_stop >= 0")
         if self.eta <= 0 or self.tau <= 0 or self.init_range <= 0 or self.ds_fraction <= 0:
             raise ValueError("positive eta, tau, init_range and ds_fraction")
 
@@ -503,8 +506,22 @@ class ExperimentConfig:
 
     def task_epoch(self, task: str, epoch: int) -> int | None:
         """The task's own epoch (0 = untrained .. E) at run epoch `epoch`; None outside its stage."""
-        k = epoch - self.epochs * self.stage(task)
-        return k if 0 <= k <= self.epochs else None
+        return self.plan(epoch).own.get(task)
+
+    def plan(self, epoch: int) -> EpochPlan:
+        """What run epoch `epoch` does: the stage schedule, worked out once for the whole epoch."""
+        stages = {n: self.stage(n) for n in self.tasks}
+        own = {n: k for n, st in stages.items() if 0 <= (k := epoch - self.epochs * st) <= self.epochs}
+        learning = [n for n, k in own.items() if k != 0]
+        sides: dict[str, str] = {}
+        if learning:
+            stage = stages[learning[0]]
+            for name, t in self.tasks.items():
+                if stages[name] < stage:
+                    sides[name] = "servo"
+                elif stages[name] > stage and t.waiting == "babble":
+                    sides[name] = "babble"
+        return EpochPlan(epoch, own, learning, sides)
 
     def settlers(self) -> dict[str, str]:
         """{task: the task that settles its state}: a joint-angle state whose joints another task with a
@@ -518,6 +535,19 @@ class ExperimentConfig:
                 if moves_it and o.exploration.goal == "fixed":
                     out[name] = other
         return out
+
+
+@dataclass(frozen=True)
+class EpochPlan:
+    """What one run epoch does (`ExperimentConfig.plan`), handed to its exploration, learning, evaluation
+    and record. `own`: the task's own epoch (0 = untrained .. E) for each task of the epoch's stage;
+    `learning`: the tasks that explore and learn (none at epoch 0); `sides`: {task: "servo" | "babble"},
+    what the tasks outside the stage do while it explores."""
+
+    epoch: int
+    own: dict[str, int]
+    learning: list[str]
+    sides: dict[str, str]
 
 
 def load_experiment(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> ExperimentConfig:

@@ -4,23 +4,23 @@ Robot time is absolute seconds (a simulator's epoch is the wall time at its star
 frames, logs and run folders line up with the rest of the world; on a real robot it is the wall clock.
 Everything that waits in robot time goes through a clock (`RobotTime`): sleeping until a time, and
 waiting for a reply, an encoder broadcast or a camera frame (`wait_for`). Timeouts are wall seconds,
-so nothing hangs when the robot stops.
+so nothing hangs when the robot stops; a robot known to be gone cancels the clock (`cancel`), and every
+wait in it raises at once.
 
 With a simulator in lockstep (`drivers.lockstep` has the protocol) the `Clock` is also the client that
 tells the world what the learner waits for, and it runs the learner's threads one at a time, in a
-fixed order of their keys, so that a run is the same whatever the thread scheduling.
+fixed order of their keys (`drivers.turns.Turns`), so that a run is the same whatever the thread scheduling.
 """
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
 import struct
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -29,6 +29,7 @@ import zenoh
 from drivers.liveliness import declare_alive
 from drivers.lockstep import CLIENT_PREFIX, TIME_TOLERANCE, Announcement, reached, sync_key
 from drivers.teardown import Closing
+from drivers.turns import Cancelled, ErrorFactory, Turns, Wait, Waits
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +53,8 @@ class ClockTimeout(TimeoutError):
 class RobotTime(Protocol):
     """What the HAL needs of a clock: robot time, and waiting in it."""
 
+    lockstep: bool = False  # whether the robot advances only while its clients wait (a lockstep simulator)
+
     def now(self) -> float: ...
 
     def sleep_until(self, t: float, timeout: float | None = None) -> float: ...
@@ -65,6 +68,9 @@ class RobotTime(Protocol):
     def count(self, sent: int = 0, received: Sequence[float] = (), images: Sequence[float] = ()) -> None: ...
 
     def track(self, can: bool = False, cameras: bool = False) -> None: ...
+
+    def cancel(self, reason: str, error: ErrorFactory = Cancelled) -> None:
+        """Every wait, now and from then on, raises `error(reason)`: the robot is gone (its time has stopped)."""
 
 
 @dataclass(frozen=True)
@@ -134,37 +140,22 @@ class WallClockPublisher(Closing):
         self._pub.close()
 
 
-@dataclass
-class _Wait:
-    """One thread blocked in `Clock.wait_for`."""
-
-    key: str
-    ready: Callable[[], bool]
-    until: float | None
-    cameras: tuple[str, ...]
-    timed_out: bool = False
-
-    @property
-    def holds(self) -> bool:
-        """Waits for something the robot gives at the current time (a reply): the world must not advance."""
-        return self.until is None and not self.cameras
-
-
-class Clock(Closing):
+class Clock(Turns, Closing):
     """Robot time from `<robot>/clock`; in lockstep also the client that lets the world advance.
 
     `now()` waits up to `first_timeout` wall seconds for the first tick, then raises ClockTimeout.
-    In lockstep only *participant* threads may wait: the thread that made the clock, and the threads
-    started inside `fork(n)` that enter `participant(key)`. One of them runs at a time; when it blocks,
-    the ready thread with the smallest key runs next; when none is ready, the world is told what they
-    wait for. A free-running robot needs none of this and any thread may wait.
+    In lockstep only *participant* threads may wait (`drivers.turns.Turns`: the thread that made the clock,
+    and the threads started inside `fork(n)` that enter `participant(key)`); when none is ready, the world
+    is told what they wait for. A free-running robot needs none of this and any thread may wait.
     """
 
+    poll = HELLO_PERIOD  # a waiting participant also looks at the tick barrier's timeout this often
+
     def __init__(self, session: zenoh.Session, robot: str, first_timeout: float = 10.0, name: str = "learner"):
+        super().__init__()
         self.robot = robot
         self.first_timeout = first_timeout
         self.client = f"{name}-{uuid.uuid4().hex[:8]}"
-        self._cond = threading.Condition(threading.Lock())
         self._t: float | None = None
         self._seq = -1
         self._lockstep = False
@@ -178,12 +169,6 @@ class Clock(Closing):
         self._fresh_images = 0
         self._can = self._cams = False  # whether the tick barrier counts CAN frames, camera frames
         self.barrier_timeouts = 0
-        # Lockstep scheduling: participant threads (ident -> key), the one allowed to run, the blocked ones.
-        self._members: dict[int, str] = {threading.get_ident(): ""}
-        self._holder: int | None = threading.get_ident()
-        self._waits: dict[int, _Wait] = {}
-        self._ready: dict[int, str] = {}  # participants that joined and wait for their first turn
-        self._joining = 0  # participants announced by `fork` that have not joined yet
         self._number = 0
         self._last: tuple | None = None  # the last announcement's content
         self._hello_at = 0.0
@@ -249,30 +234,20 @@ class Clock(Closing):
         self._cond.notify_all()
         self._schedule()
 
-    def _schedule(self) -> None:
-        """Hand the turn to the ready participant with the smallest key, or tell the world; lock held.
+    # ------------------------------------------------------------ turns in lockstep (`Turns`)
 
-        While a reply some thread waits for is outstanding nobody runs, so the order of the threads
-        never depends on how fast the bus answers.
-        """
-        if not self._lockstep or self._holder is not None or self._joining:
-            return
-        best: tuple[str, int] | None = None
-        for ident, w in self._waits.items():
-            if w.timed_out or w.ready() or (w.until is not None and reached(self._t, w.until)):
-                if best is None or w.key < best[0]:
-                    best = (w.key, ident)
-            elif w.holds:
-                self._say()
-                return
-        for ident, key in self._ready.items():
-            if best is None or key < best[0]:
-                best = (key, ident)
-        if best is None:
-            self._say()
-        else:
-            self._holder = best[1]
-            self._cond.notify_all()
+    def _taking_turns(self) -> bool:
+        return self._lockstep
+
+    def _due(self, w: Wait) -> bool:
+        return w.timed_out or w.ready() or (w.until is not None and reached(self._t, w.until))
+
+    def _stalled(self) -> None:
+        """The world goes on once it hears what the participants wait for (it ticks when it has)."""
+        self._say()
+
+    def _woken(self) -> None:
+        self._check_barrier()
 
     def _say(self, force: bool = False) -> None:
         """Announce what the blocked participants wait for (lock held; the put does not call back here)."""
@@ -335,6 +310,7 @@ class Clock(Closing):
         """Latest time, waiting up to `timeout` for the first tick; called with the condition held."""
         deadline = time.monotonic() + timeout
         while self._t is None:
+            self._check_cancelled()
             left = deadline - time.monotonic()
             if left <= 0:
                 raise ClockTimeout(f"no time on {clock_key(self.robot)} within {timeout:g} s (is the robot up?)")
@@ -364,35 +340,18 @@ class Clock(Closing):
                 return True
             if not self._lockstep:
                 while True:
+                    self._check_cancelled()
                     left = deadline - time.monotonic()
                     if left <= 0:
                         return False
                     self._cond.wait(left)
                     if ready() or (until is not None and reached(self._t, until)):
                         return True
-            return self._lockstep_wait(_Wait("", ready, until, cameras), deadline)
-
-    def _lockstep_wait(self, w: _Wait, deadline: float) -> bool:
-        me = threading.get_ident()
-        if me not in self._members:
-            raise RuntimeError(f"{clock_key(self.robot)}: a thread waited in lockstep without being a participant")
-        w.key = self._members[me]
-        self._waits[me] = w
-        if self._holder == me:
-            self._holder = None
-        self._schedule()
-        try:
-            while self._holder != me:
-                left = deadline - time.monotonic()
-                if left <= 0 and not w.timed_out:
-                    w.timed_out = True
-                    self._schedule()
-                    continue
-                self._cond.wait(max(min(left, HELLO_PERIOD), 0.001) if left > 0 else HELLO_PERIOD)
-                self._check_barrier()
-        finally:
-            del self._waits[me]
-        return not w.timed_out or w.ready() or (w.until is not None and reached(self._t, w.until))
+            if not self._participates():
+                raise RuntimeError(f"{clock_key(self.robot)}: a thread waited in lockstep without being a participant")
+            w = Wait(until, ready, cameras)
+            self._wait_turn(w, deadline)
+            return not w.timed_out or w.ready() or (w.until is not None and reached(self._t, w.until))
 
     def _check_barrier(self) -> None:
         if self._pending is not None and time.monotonic() - self._pending_since > BARRIER_TIMEOUT:
@@ -414,50 +373,6 @@ class Clock(Closing):
         """Sleep `dt` seconds of robot time; returns the robot time then."""
         return self.sleep_until(self.now() + dt, timeout)
 
-    # ------------------------------------------------------------ participant threads (lockstep)
-
-    @contextlib.contextmanager
-    def fork(self, n: int) -> Iterator[None]:
-        """The calling participant hands its turn to `n` threads started in the block, each inside
-        `participant(key)`; it takes its turn back when the block ends (after they finished)."""
-        me = threading.get_ident()
-        with self._cond:
-            key = self._members.pop(me)
-            self._joining += n
-            if self._holder == me:
-                self._holder = None
-        try:
-            yield
-        finally:
-            self._join(me, key, joined=0)
-
-    @contextlib.contextmanager
-    def participant(self, key: str) -> Iterator[None]:
-        """Run the block as a participant that `fork` announced; threads take turns in order of `key`."""
-        me = threading.get_ident()
-        self._join(me, key, joined=1)
-        try:
-            yield
-        finally:
-            with self._cond:
-                del self._members[me]
-                if self._holder == me:
-                    self._holder = None
-                self._schedule()
-
-    def _join(self, me: int, key: str, joined: int) -> None:
-        with self._cond:
-            self._joining -= joined
-            self._members[me] = key
-            self._ready[me] = key
-            if not self._lockstep:
-                self._holder = me
-            self._schedule()
-            while self._holder != me:
-                self._cond.wait(HELLO_PERIOD)
-                self._check_barrier()
-            del self._ready[me]
-
     def close(self) -> None:
         with self._cond:
             self._closed = True  # a tick arriving meanwhile must not announce on an undeclared publisher
@@ -466,11 +381,10 @@ class Clock(Closing):
         self._announce.undeclare()
 
 
-class WallClock(Closing):
+class WallClock(Waits, Closing):
     """The same interface on the local wall clock (`time.time()`), for a robot that stamps in wall time."""
 
-    def __init__(self) -> None:
-        self._cond = threading.Condition(threading.Lock())
+    lockstep = False
 
     def now(self) -> float:
         return time.time()
@@ -478,9 +392,11 @@ class WallClock(Closing):
     def sleep_until(self, t: float, timeout: float | None = None) -> float:
         if timeout is not None and t - time.time() > timeout:
             raise ClockTimeout(f"wall time {t:.6f} is more than {timeout:g} s away")  # known now: fail at once
-        # time.sleep may wake a little early on some systems; loop until the time has passed
-        while (now := time.time()) < t:
-            time.sleep(t - now)
+        # a wait may wake a little early (or be woken by `notify`); loop until the time has passed
+        with self._cond:
+            while (now := time.time()) < t:
+                self._check_cancelled()
+                self._cond.wait(t - now)
         return now
 
     def wait(self, dt: float, timeout: float | None = None) -> float:
@@ -492,6 +408,7 @@ class WallClock(Closing):
         deadline = time.monotonic() + timeout
         with self._cond:
             while not (ready() or (until is not None and reached(time.time(), until))):
+                self._check_cancelled()
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False

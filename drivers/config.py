@@ -9,6 +9,7 @@ fails at start rather than halfway through a run.
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 import types
 import typing
@@ -93,6 +94,8 @@ def _convert(value: Any, tp: Any, path: str, source: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             fail()
+        if not math.isfinite(value):  # YAML's .nan and .inf: no field of ours means either
+            raise ConfigError(source, path, "a finite number", value)
         return float(value)
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):

@@ -10,7 +10,8 @@
 The stages follow ros2_control's hardware life cycle (on_configure / on_activate / on_deactivate) and
 LeRobot's connect / disconnect: a failure names the stage and the part, nothing moves before
 `activate()`, and `close()` is safe at any stage. What is passed in (a session, a bus, a clock) is used
-and left open; what the client opens it closes.
+and left open; what the client opens it closes. `cancel()` is for a robot that is gone (the learner's
+watch on its liveliness says so): every wait in its time ends, connecting included.
 
 Two Protocols are the seams on either side: `RobotDriver` is what brings a robot side up (a simulator,
 `sim_bridge.daemon:SimBridge`, or a real robot's `drivers.real:RealRobot`, named by `driver:` in a robot
@@ -19,6 +20,7 @@ YAML), and `drivers.clock.RobotTime` is the clock the client waits in.
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -29,6 +31,7 @@ from drivers.can.bus import make_bus
 from drivers.can.motion_control import MotionControl, MotionControlError
 from drivers.clock import Clock, RobotTime
 from drivers.robot import RobotConfig
+from drivers.turns import Cancelled, ErrorFactory
 from drivers.zenoh_session import ZenohConfig, open_session
 
 __all__ = ["ClientTimeouts", "RobotClient", "RobotClientError", "RobotDriver", "RobotTime"]
@@ -92,6 +95,8 @@ class RobotClient:
         self.cameras: dict[str, CameraSubscriber] = {}
         self.stage = "unconnected"
         self._owned: list[Any] = []  # (what, how to close it), closed in reverse order
+        self._lock = threading.Lock()  # `clock` and `_cancelled`: `cancel` comes from another thread
+        self._cancelled: tuple[str, ErrorFactory] | None = None
 
     def _need(self, *stages: str) -> None:
         if self.stage not in stages:
@@ -112,8 +117,12 @@ class RobotClient:
             self._owned.append(self.bus.shutdown)
         if self.clock is None:
             # The robot side may still be starting: its first tick is awaited up to `connect`.
-            self.clock = Clock(self.session, self.robot.name, first_timeout=self.timeouts.connect)
-            self._owned.append(self.clock.close)
+            clock = Clock(self.session, self.robot.name, first_timeout=self.timeouts.connect)
+            self._owned.append(clock.close)
+            with self._lock:
+                self.clock, cancelled = clock, self._cancelled
+            if cancelled is not None:
+                clock.cancel(*cancelled)
         self.clock.now()
         self.stage = "connected"
         return self
@@ -179,6 +188,15 @@ class RobotClient:
             self._owned.pop()()
         self.stage = "closed"
 
+    def cancel(self, reason: str, error: ErrorFactory = Cancelled) -> None:
+        """The robot is gone: every wait in its time, now and from then on, raises `error(reason)`
+        (`RobotTime.cancel`; a clock the client has yet to open is made cancelled). Safe from any thread."""
+        with self._lock:
+            self._cancelled = self._cancelled or (reason, error)  # the first cancel stands, as the clock's
+            clock = self.clock
+        if clock is not None:
+            clock.cancel(reason, error)
+
     def __enter__(self) -> RobotClient:
         return self.connect()
 
@@ -208,7 +226,7 @@ class RobotClient:
                     f"robot {self.robot.name} has no camera {name!r} (cameras: {sorted(self.robot.cameras)})"
                 )
             if on_demand is None:
-                on_demand = not getattr(self.clock, "lockstep", False)
+                on_demand = not self.clock.lockstep
             sub = CameraSubscriber(self.session, self.robot.name, name, on_demand=on_demand, clock=self.clock)
             if not on_demand:
                 # Frames are checked against the camera's own description from now on; and the query's reply

@@ -40,17 +40,14 @@ which meet each other over links opened either way.
 
 from __future__ import annotations
 
-import argparse
 import copy
 import ssl
-import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from drivers import config
-from drivers.teardown import stop_on_signals
 
 KEY_GROUPS = {
     "can": "can/{channel}/**",
@@ -297,18 +294,16 @@ def _file(source: str, name: str, base: Path, value: str) -> str:
 
 
 def _common_name(path: str) -> str | None:
-    decode = getattr(getattr(ssl, "_ssl", None), "_test_decode_cert", None)  # CPython's PEM decoder
-    if decode is None:
-        return None
+    """The subject common name of the PEM certificate at `path` (None: none, or not a certificate)."""
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
     try:
-        subject = decode(path).get("subject", ())
-    except (OSError, ValueError, ssl.SSLError):
+        cert = x509.load_pem_x509_certificate(Path(path).read_bytes())
+    except (OSError, ValueError):
         return None
-    for rdn in subject:
-        for key, value in rdn:
-            if key == "commonName":
-                return value
-    return None
+    names = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+    return str(names[0].value) if names else None
 
 
 def resolve(
@@ -437,40 +432,3 @@ def apply_to_robot(cfg: Any, path: str | Path) -> None:
                 except ValueError:
                     raise config.ConfigError(source, f"can.bus.{name}", _TLS_ENDPOINT, ep) from None
         bus.setdefault("security", sec)
-
-
-# ---------------------------------------------------------------------------- a router
-
-
-def main(argv: list[str] | None = None) -> int:
-    """`python -m drivers.security ROBOT.yaml --router tls/0.0.0.0:7447`: a Zenoh router with the robot's security."""
-    ap = argparse.ArgumentParser(prog="python -m drivers.security", description=main.__doc__)
-    ap.add_argument("robot", help="robot config YAML with a security: section")
-    ap.add_argument("--router", action="append", required=True, metavar="ENDPOINT", help="endpoint to listen on")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
-    args = ap.parse_args(argv)
-    import zenoh
-
-    from drivers.robot import load_robot
-    from drivers.zenoh_session import ZenohConfig, open_session
-
-    try:
-        robot = load_robot(args.robot, args.set)
-        if robot.zenoh.security is None:
-            raise config.ConfigError(args.robot, "security", "a security section (a router without one is open)", None)
-        cfg = ZenohConfig(mode="router", listen=list(args.router), security=robot.zenoh.security)
-        session = open_session(cfg)
-    except (config.ConfigError, ValueError, zenoh.ZError) as e:
-        print(f"zenoh router: {e}", file=sys.stderr)
-        return 2
-    stop = stop_on_signals()
-    try:
-        print(f"zenoh router: {robot.name} on {', '.join(args.router)} ({robot.zenoh.security}): ready", flush=True)
-        stop.wait()
-    finally:
-        session.close()
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

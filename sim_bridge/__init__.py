@@ -1,9 +1,6 @@
-"""Simulated robots (MuJoCo James and iCub) behind emulated CAN cards and Zenoh cameras."""
+"""Simulated robots (MuJoCo James and iCub) behind emulated CAN cards and Zenoh cameras.
 
-import os
-
-# MuJoCo picks its OpenGL backend at import: EGL renders headless (Mesa llvmpipe on CPU-only machines).
-os.environ.setdefault("MUJOCO_GL", "egl")
-# llvmpipe rasterises in the calling thread: an eye frame (320x240) is too small to gain from its worker
-# threads, which cost more in hand-offs (iCub eye frame on 2 cores: 1.5 ms in the thread, 2.2 ms with workers).
-os.environ.setdefault("LP_NUM_THREADS", "0")
+MuJoCo picks its OpenGL backend when it is imported (`MUJOCO_GL`): the entry points that start a simulator
+choose it for their process (`confsm sim` / `confsm run`, `python -m sim_bridge.daemon`: EGL, headless); a
+program of one's own sets `MUJOCO_GL=egl` (and `LP_NUM_THREADS=0`, see `sim_bridge.daemon.RENDERING`) itself.
+"""

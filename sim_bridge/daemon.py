@@ -40,6 +40,7 @@ import argparse
 import collections
 import logging
 import math
+import os
 import sys
 import threading
 import time
@@ -62,11 +63,15 @@ from drivers.robot import RobotConfig, load_robot
 from drivers.sim_state import STATE_VERSION, state_key
 from drivers.teardown import release, stop_on_signals
 from drivers.zenoh_session import open_session
-from sim_bridge.world import World
 
 log = logging.getLogger("sim_bridge")
 
 DAEMON = "sim"  # liveliness token <robot>/alive/sim
+# How the daemon's process renders (`main`; `confsm sim` chooses the same). MuJoCo picks its OpenGL backend at
+# import: EGL renders headless (Mesa llvmpipe on CPU-only machines). llvmpipe rasterises in the calling thread:
+# an eye frame (320x240) is too small to gain from its worker threads, which cost more in hand-offs (iCub eye
+# frame on 2 cores: 1.5 ms in the thread, 2.2 ms with workers).
+RENDERING = {"MUJOCO_GL": "egl", "LP_NUM_THREADS": "0"}
 MAX_LAG = 0.5  # wall s behind schedule before a paced loop stops trying to catch up
 HOLD_WAIT = 0.05  # wall s a holding lockstep world waits between looks at the bus (strangers' queries)
 RETICK = 0.1  # wall s a client may stay behind the latest tick before the world publishes it again
@@ -107,6 +112,8 @@ class SimBridge:
     """
 
     def __init__(self, robot_cfg: RobotConfig, session: zenoh.Session | None = None):
+        from sim_bridge.world import World  # MuJoCo: imported once a bridge is made, after `main` chose the renderer
+
         self.cfg = robot_cfg
         self.world = World(robot_cfg)
         self.sim = self.world.sim
@@ -452,6 +459,9 @@ class SimBridge:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """`python -m sim_bridge.daemon`: the process's choices (rendering, signals), then the bridge until a stop."""
+    for name, value in RENDERING.items():
+        os.environ.setdefault(name, value)
     parser = argparse.ArgumentParser(prog="python -m sim_bridge.daemon", description=__doc__.splitlines()[0])
     parser.add_argument("robot", help="robot YAML, e.g. configs/robots/james.yaml")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value")

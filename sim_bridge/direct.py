@@ -4,7 +4,7 @@ on Zenoh.
 `confsm.envs.direct` (the learner's `environment: direct`) loads `DirectRobot` by name, as the CLI loads
 a robot driver, and runs each task on it the way `confsm.envs.hal.HalEnvironment` runs it on the HAL:
 
-- joints move along the emulated card's own minimum-jerk trajectory (`drivers.can.card._Axis`: the same
+- joints move along the emulated card's own minimum-jerk trajectory (`drivers.can.card.Axis`: the same
   object the firmware uses, ticked every 1 ms of robot time after the physics, as the lockstep daemon
   does), to targets rounded to encoder ticks at the speed the host driver sends (`ref_speed`, quantised
   as the POSITION_MOVE speed field is); joints read as their encoders do (whole ticks);
@@ -19,23 +19,16 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
 
 from drivers.can import protocol as p
-from drivers.can.card import _EPS, _Axis
+from drivers.can.card import Axis
 from drivers.robot import RobotConfig
 from sim_bridge.world import MS, World
-
-
-def move_speed_ticks(ref_speed_deg: float, ticks_per_deg: float) -> float:
-    """The trajectory speed (ticks/s) a card runs a POSITION_MOVE from the host driver at: the driver
-    sends round(|ref_speed * tpd| / 10) in the 16-bit speed field, the card multiplies by 10."""
-    field = min(max(1, round(abs(ref_speed_deg * ticks_per_deg) / 10)), 2**15 - 1)
-    return field * 10.0
 
 
 class DirectRobot:
@@ -47,7 +40,7 @@ class DirectRobot:
         self.world: World = self.call(World, robot)
         self.epoch = self.world.sim.epoch if self.world.sim.epoch is not None else round(time.time(), 3)
         self.joint_cfg = {j.name: j for part in robot.can.parts.values() for j in part.joints}
-        self.axes: dict[str, _Axis] = {}
+        self.axes: dict[str, Axis] = {}
         self.ref_speed = {n: j.ref_speed for n, j in self.joint_cfg.items()}
         self.lock = threading.RLock()  # world time and axes; the scheduler holds it while advancing
 
@@ -64,7 +57,7 @@ class DirectRobot:
         with self.lock:
             for n in names:
                 if n not in self.axes:
-                    ax = _Axis(self.joint_cfg[n], self.world.joints[n])
+                    ax = Axis(self.joint_cfg[n], self.world.joints[n])
                     ax.enter(p.ControlMode.POSITION, self.world.time)
                     j = self.joint_cfg[n]
                     lo, hi = p.limit_ticks(j.min, j.max, ax.tpd)  # as the host driver's open() sets them
@@ -77,15 +70,17 @@ class DirectRobot:
         with self.lock:
             return np.array([self.axes[n].encoder() / self.axes[n].tpd for n in names])
 
-    def position_move(self, names: list[str], target_deg: np.ndarray) -> float:
-        """Plan the moves as the cards would; the world time (s) the last of them ends (first 1 ms tick)."""
+    def position_move(self, targets: Sequence[float], joints: Sequence[str]) -> float:
+        """Plan the moves to `targets` (deg) of `joints` as their cards would (the speed as the host driver's
+        POSITION_MOVE field carries `ref_speed`); the world time (s) the last of them ends (first 1 ms tick)."""
         with self.lock:
             now, end = self.world.time, self.world.time
-            for n, deg in zip(names, target_deg, strict=True):
+            for deg, n in zip(targets, joints, strict=True):
                 ax = self.axes[n]
-                ax.move(now, float(round(deg * ax.tpd)), move_speed_ticks(self.ref_speed[n], ax.tpd))
-                end = max(end, now + ax.duration)
-            return math.ceil((end - _EPS) / MS - 1e-6) * MS
+                speed = p.speed_ticks(p.speed_field(self.ref_speed[n] * ax.tpd))
+                ax.move(now, float(round(deg * ax.tpd)), speed)
+                end = max(end, ax.ends_at)
+            return math.ceil(end / MS - 1e-6) * MS
 
     def advance_to(self, t_world: float) -> None:
         """Step physics and the axes 1 ms at a time up to world time `t_world`."""

@@ -1,8 +1,10 @@
 import os
 import signal
 
-# Renders on CPU-only machines; set before anything imports mujoco.
+# The rendering `confsm` and `python -m sim_bridge.daemon` choose for their processes (`RENDERING` there), for
+# the simulators the tests start in theirs: set before anything imports mujoco.
 os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("LP_NUM_THREADS", "0")
 
 # A suite started as a background job (`cmd &` in a non-interactive shell) inherits SIGINT ignored, and so
 # would every process a test starts and then stops with SIGINT (`can.logger`, `confsm sim`): they would

@@ -276,11 +276,16 @@ def test_on_frame_errors_are_logged_and_counted(session, caplog):
         wait_until(lambda: pub.subscribed)
         for seq in range(1, 6):
             pub.publish(pattern(seq, W, H), float(seq))
-        wait_until(lambda: sub.received == 5)
+
+        def logged() -> list[logging.LogRecord]:
+            return [r for r in caplog.records if "on_frame raised" in r.getMessage()]
+
+        # A frame is counted received before its callback runs, and the error is logged after it is counted:
+        # wait for the last callback's log record, not for the count (under load it comes later).
+        wait_until(lambda: sub.received == 5 and len(seen) == 5 and len(logged()) == 3)
         assert seen == [1, 2, 3, 4, 5] and sub.callback_errors == 3 and sub.malformed == 0
         assert sub.latest().seq == 5
-    logged = [r for r in caplog.records if "on_frame raised" in r.getMessage()]
-    assert len(logged) == 3 and all(r.exc_info for r in logged)
+    assert len(logged()) == 3 and all(r.exc_info for r in logged())
 
 
 def test_on_frame_skips_malformed_payloads(session, caplog):
@@ -336,6 +341,8 @@ def test_frames_that_disagree_with_the_camera_info_or_carry_a_bad_stamp_are_reje
 
 def test_a_frame_stamped_in_the_future_is_rejected_and_counted(session):
     class Clock:  # robot time 100 s; frames_after waits through it
+        lockstep = False
+
         def now(self):
             return 100.0
 

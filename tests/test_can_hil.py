@@ -1,4 +1,5 @@
-"""The HIL contract over python-can's `virtual` bus (cards in a CardRack thread), plus host-driver details."""
+"""The HIL contract over python-can's `virtual` bus and this project's `local` one (cards in a CardRack thread),
+plus host-driver details."""
 
 import contextlib
 import os
@@ -51,12 +52,13 @@ class VirtualRig:
 
 
 @contextlib.contextmanager
-def open_virtual_rig(robot_time: bool = False) -> Iterator[VirtualRig]:
-    """Cards in a wall-time CardRack thread; with `robot_time` the bus keeps the rack's stamps (its tick
-    times, as `drivers.can.bus.make_bus` does) instead of restamping frames with the wall time they left."""
+def open_virtual_rig(robot_time: bool = False, interface: str = "virtual") -> Iterator[VirtualRig]:
+    """Cards in a wall-time CardRack thread on an in-process bus (`local`: with its burst fast paths); with
+    `robot_time` the bus keeps the rack's stamps (its tick times, as `drivers.can.bus.make_bus` does) instead
+    of restamping frames with the wall time they left."""
     channel = f"hil-{uuid.uuid4().hex}"
-    cards_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=robot_time)
-    host_bus = can.Bus(interface="virtual", channel=channel)
+    cards_bus = can.Bus(interface=interface, channel=channel, preserve_timestamps=robot_time)
+    host_bus = can.Bus(interface=interface, channel=channel)
     rack = CardRack(cards_bus, cards_for(CONTRACT_JOINTS))
     try:
         rack.start()
@@ -74,10 +76,22 @@ def virtual_rig():
         yield rig
 
 
+@pytest.fixture
+def local_rig():
+    with open_virtual_rig(interface="local") as rig:
+        yield rig
+
+
 class TestVirtual(MotionControlContract):
     @pytest.fixture
     def rig(self, virtual_rig):
         return virtual_rig
+
+
+class TestLocal(MotionControlContract):
+    @pytest.fixture
+    def rig(self, local_rig):
+        return local_rig
 
 
 class FakeClock(WallClock):
@@ -301,24 +315,26 @@ def test_card_server_rejects_an_unknown_part(tmp_path):
     assert "nope" in out.stderr and "arm" in out.stderr
 
 
-def test_several_parts_share_one_host_bus(virtual_rig):
+@pytest.mark.parametrize("interface", ["virtual", "local"])
+def test_several_parts_share_one_host_bus(interface):
     """One bus node per process: every part's driver sees every frame (one shared receiver)."""
     arm, head = CONTRACT_JOINTS[:2], CONTRACT_JOINTS[2:]
-    with (
-        MotionControl("arm", arm, virtual_rig.bus, reply_timeout=2.0) as mc_arm,
-        MotionControl("head", head, virtual_rig.bus, reply_timeout=2.0) as mc_head,
-    ):
-        for _ in range(20):  # replies and broadcasts reach both, every time
-            assert mc_arm.control_modes() == [p.ControlMode.IDLE] * 2
-            assert mc_head.control_modes() == [p.ControlMode.IDLE]
-        mc_head.set_control_mode("position")
-        mc_head.position_move([30.0])
-        done_at = mc_head.wait_motion_done(timeout=WAIT)
-        assert fresh_encoders(mc_head, after=done_at) == pytest.approx([30.0], abs=0.02)
-        assert np.isfinite(fresh_encoders(mc_arm, after=done_at)).all()
-    # both closed: the shared receiver is gone, a new driver starts a new one
-    with MotionControl("arm", arm, virtual_rig.bus, reply_timeout=2.0) as mc:
-        assert mc.control_modes() == [p.ControlMode.IDLE] * 2
+    with open_virtual_rig(interface=interface) as rig:
+        with (
+            MotionControl("arm", arm, rig.bus, reply_timeout=2.0) as mc_arm,
+            MotionControl("head", head, rig.bus, reply_timeout=2.0) as mc_head,
+        ):
+            for _ in range(20):  # replies and broadcasts reach both, every time
+                assert mc_arm.control_modes() == [p.ControlMode.IDLE] * 2
+                assert mc_head.control_modes() == [p.ControlMode.IDLE]
+            mc_head.set_control_mode("position")
+            mc_head.position_move([30.0])
+            done_at = mc_head.wait_motion_done(timeout=WAIT)
+            assert fresh_encoders(mc_head, after=done_at) == pytest.approx([30.0], abs=0.02)
+            assert np.isfinite(fresh_encoders(mc_arm, after=done_at)).all()
+        # both closed: the shared receiver is gone, a new driver starts a new one
+        with MotionControl("arm", arm, rig.bus, reply_timeout=2.0) as mc:
+            assert mc.control_modes() == [p.ControlMode.IDLE] * 2
 
 
 def test_velocity_mode_and_encoder_speeds_in_robot_time():

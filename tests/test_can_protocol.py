@@ -213,3 +213,48 @@ def test_destination_routes_polling_classes_only():
     assert p.destination(p.encode_discovery()) == p.BROADCAST
     assert p.destination(p.encode_position(5, 0, 0)) is None
     assert p.destination(frame(0x005, b"", ext=True)) is None
+
+
+@given(
+    st.lists(
+        st.tuples(st.integers(0, 0x1FFFFFFF), st.binary(max_size=8), st.booleans(), st.booleans(), st.booleans()),
+        max_size=12,
+    ),
+    st.integers(0, 3),
+)
+def test_the_bulk_decoders_say_what_the_frame_by_frame_ones_do(specs, start):
+    """`decode_positions` takes the run of POSITION broadcasts `decode_position` accepts; `board_stamps` the
+    stamps of the standard frames whose source is a board."""
+    frames = []
+    for k, (ident, data, ext, err, remote) in enumerate(specs):
+        if k % 3:  # runs of two broadcasts between fuzzed frames
+            m = p.encode_position(1 + k % 14, k, -k)
+        else:
+            ident = ident if ext else ident & (0x7FF if k % 2 else 0xFFF)  # 11-bit IDs, and some just beyond
+            m = can.Message(arbitration_id=ident, data=data, is_extended_id=ext, check=False)
+            m.is_error_frame, m.is_remote_frame = err, remote
+        m.timestamp = float(k)
+        frames.append(m)
+
+    def one(m):
+        try:
+            return (m.timestamp, *p.decode_position(m))
+        except p.ProtocolError:
+            return None
+
+    start = min(start, len(frames))
+    expected = []
+    for m in frames[start:]:
+        if one(m) is None:
+            break
+        expected.append(one(m))
+    assert p.decode_positions(frames, start) == (expected, start + len(expected))
+    from_boards = [m.timestamp for m in frames if p.standard(m) and p.parse_id(m.arbitration_id)[1] != p.HOST]
+    assert p.board_stamps(frames) == from_boards
+
+
+def test_speed_fields_count_tens_of_ticks_per_second():
+    assert p.speed_ticks(50) == 500.0 and p.speed_field(-504.9) == 50 and p.speed_field(505.1) == 51
+    assert p.speed_field(0.0) == 1 and p.speed_field(1e9) == 2**15 - 1  # 0 would ask for the reference speed
+    assert p.velocity_field(-504.9) == -50 and p.velocity_field(-1e9) == -(2**15) and p.velocity_field(1e9) == 2**15 - 1
+    assert p.velocity_field(0.0) == 0

@@ -30,7 +30,7 @@ from transport_rigs import (
 )
 from zenoh_peer import DATA, ECHO, PING, PONG, data_frame
 
-from drivers.can.bus import BusOpenError, handing_sender, make_bus, send_all
+from drivers.can.bus import BusOpenError, make_bus, send_all
 from drivers.can.card import cards_for
 from drivers.can.config import JointConfig
 from drivers.can.rack import CardRack
@@ -276,7 +276,7 @@ def test_make_bus_errors_name_interface_channel_and_cause():
 
 
 def test_send_all_sends_a_burst_in_order_on_any_bus(channel):
-    for interface in ("zenoh", "virtual"):
+    for interface in ("zenoh", "local", "virtual"):
         a = make_bus({"interface": interface, "channel": channel})
         b = make_bus({"interface": interface, "channel": channel})
         try:
@@ -475,16 +475,16 @@ class TestSocketcan(MotionControlContract):
         assert rack.error is None
 
 
-def test_the_virtual_bus_hand_over_delivers_a_burst_in_order_and_names_a_full_queue():
-    """`handing_sender`: the first receiver gets the frames themselves, another equal copies; a bounded
+def test_the_local_bus_hand_over_delivers_a_burst_in_order_and_names_a_full_queue():
+    """`LocalBus.send_many`: the first receiver gets the frames themselves, another equal copies; a bounded
     receive queue takes what fits, and the sender hears that some did not go."""
     channel = f"handover-{time.monotonic_ns()}"
     with (
-        can.Bus(interface="virtual", channel=channel, preserve_timestamps=True) as tx,
-        can.Bus(interface="virtual", channel=channel, preserve_timestamps=True) as first,
-        can.Bus(interface="virtual", channel=channel, preserve_timestamps=True, rx_queue_size=3) as small,
+        can.Bus(interface="local", channel=channel, preserve_timestamps=True) as tx,
+        can.Bus(interface="local", channel=channel, preserve_timestamps=True) as first,
+        can.Bus(interface="local", channel=channel, preserve_timestamps=True, rx_queue_size=3) as small,
     ):
-        send_many = handing_sender(tx)
+        send_many = tx.send_many
         burst = [
             can.Message(arbitration_id=0x100 + i, data=[i], is_extended_id=False, timestamp=7.0 + i) for i in range(5)
         ]

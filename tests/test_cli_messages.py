@@ -81,9 +81,9 @@ def test_a_run_folder_config_repeats_the_run_from_anywhere(tmp_path):
 
 def test_the_robot_config_beside_a_run_holds_every_override(tmp_path):
     """`robot.yaml` is the robot config with the experiment's and --set robot.* overrides applied."""
-    from confsm.cli import ROBOT_FILE, standalone
-    from confsm.compose import resolve_robot, robot_dict
+    from confsm.compose import resolve_robot, robot_dict, standalone
     from confsm.config import load_experiment
+    from confsm.run.folder import ROBOT as ROBOT_FILE
     from drivers.robot import load_robot
 
     exp = load_experiment(JAMES_EXP)

@@ -10,6 +10,7 @@ from proc_camera import ROBOT
 
 from drivers.clock import Clock, ClockPublisher, ClockTimeout, WallClock, WallClockPublisher
 from drivers.liveliness import LivelinessTimeout, LivelinessWatcher, declare_alive, wait_for_alive
+from drivers.turns import Cancelled
 from drivers.zenoh_session import ZenohConfig, open_session
 
 
@@ -80,6 +81,67 @@ def test_wall_clock_and_wall_clock_publisher(session, peer):
         robot_now = clock.now()
         assert abs(robot_now - time.time()) < 5.0
         assert clock.wait(0.05, timeout=20) >= robot_now + 0.05
+
+
+def routed(clock: Clock, pub: ClockPublisher, lockstep: bool = False) -> None:
+    """Publish a tick at robot time 1.0 until the clock has it (the subscription is routed)."""
+    deadline = time.monotonic() + 20
+    while True:
+        pub.publish(1.0, seq=1, lockstep=lockstep)
+        try:
+            clock.now()
+            return
+        except ClockTimeout:
+            assert time.monotonic() < deadline
+
+
+@pytest.mark.parametrize("lockstep", [False, True], ids=["free", "lockstep"])
+def test_a_cancelled_clock_ends_the_waits_in_its_time(session, peer, lockstep):
+    """A robot that is gone cancels its clock: a wait that would never end raises, and so does every later one
+    (before its 30 s timeout: a ClockTimeout would fail `raises`)."""
+    with Clock(session, ROBOT, first_timeout=0.05) as clock, ClockPublisher(peer, ROBOT) as pub:
+        routed(clock, pub, lockstep)
+        assert clock.lockstep == lockstep
+        threading.Timer(0.2, clock.cancel, ("robot gone",)).start()
+        with pytest.raises(Cancelled, match="robot gone"):
+            clock.sleep_until(5.0, timeout=30)  # the robot's time stopped at 1.0
+        with pytest.raises(Cancelled, match="robot gone"):
+            clock.wait_for(lambda: False, timeout=30)
+        assert clock.now() == 1.0  # the time it stopped at still reads
+
+
+def test_a_cancel_raises_the_cancellers_error_in_every_thread(session, peer):
+    class Gone(RuntimeError):
+        pass
+
+    with Clock(session, ROBOT, first_timeout=0.05) as clock, ClockPublisher(peer, ROBOT) as pub:
+        routed(clock, pub, lockstep=True)
+        raised: list[BaseException] = []
+
+        def task() -> None:  # cancelled waiting for its first turn, or in its sleep
+            try:
+                with clock.participant("task"):
+                    clock.sleep_until(5.0, timeout=30)
+            except Gone as e:
+                raised.append(e)
+
+        with clock.fork(2):
+            threads = [threading.Thread(target=task) for _ in range(2)]
+            for t in threads:
+                t.start()
+            clock.cancel("robot gone", Gone)
+            for t in threads:
+                t.join(30)
+        assert [str(e) for e in raised] == ["robot gone"] * 2
+
+
+def test_a_cancelled_wall_clock_ends_its_waits():
+    wall = WallClock()
+    wall.cancel("robot gone")
+    with pytest.raises(Cancelled, match="robot gone"):
+        wall.sleep_until(wall.now() + 30)
+    with pytest.raises(Cancelled, match="robot gone"):
+        wall.wait_for(lambda: False, timeout=30)
 
 
 def test_liveliness_reports_a_killed_daemon_gone(session, proc):

@@ -4,6 +4,7 @@ from pathlib import Path
 
 import pytest
 
+from confsm.core.env import Environments
 from drivers import config
 from drivers.config import ConfigError
 from drivers.robot import RobotConfig
@@ -148,8 +149,8 @@ def test_an_environment_that_does_not_import_fails_at_start(tmp_path):
     assert str(p) in msg and "field 'environment'" in msg and "no_such_package" in msg and "\n" not in msg
 
 
-class _Arms(dict):
-    """A factory loaded by `module:Class` name: planar arms for every task."""
+class _Arms(Environments):
+    """A factory loaded by `module:Class` name: planar arms for every task, closed together."""
 
     closed = False
 
@@ -173,7 +174,8 @@ def test_a_factory_by_dotted_name_gets_the_config_and_path(tmp_path):
     p = write_experiment(tmp_path, "environment: tests.test_config:_Arms")
     exp = load_experiment(p)
     with contextlib.ExitStack() as stack:
-        envs, threads = open_environments(exp, p, [], True, stack)
+        envs = open_environments(exp, p, [], True, stack)
+        threads = envs.threads
         assert set(envs) == {"reach"} and isinstance(threads, FreeThreads)
         assert envs["reach"].observe() is not None
     import importlib

@@ -7,7 +7,6 @@ from __future__ import annotations
 import os
 import re
 import shlex
-import sqlite3
 import subprocess
 import sys
 import threading
@@ -18,6 +17,8 @@ from test_e2e import confsm, finish
 from test_lockstep import EPOCH, JAMES, JAMES_ROBOT, JAMES_SMALL, metrics
 from transport_rigs import free_zenoh_channel, readline
 
+from confsm.run.folder import STORE
+from confsm.run.store import comparable_rows
 from drivers.can.bus import make_bus
 from drivers.can.motion_control import MotionControl
 from drivers.clock import Clock
@@ -39,17 +40,7 @@ def readme_commands(section: str) -> list[str]:
 
 
 def relative_samples(run: Path) -> list[tuple]:
-    """Every stored column but the row id and robot instance, with time from the run's first step (a daemon's
-    epoch is its own)."""
-    con = sqlite3.connect(f"file:{run / 'samples.sqlite'}?mode=ro", uri=True)
-    try:
-        cols = [r[1] for r in con.execute("PRAGMA table_info(samples)") if r[1] not in ("id", "robot")]
-        rows = con.execute(f"SELECT {', '.join(cols)} FROM samples ORDER BY task, epoch, step").fetchall()
-    finally:
-        con.close()
-    t = cols.index("time")
-    t0 = min(r[t] for r in rows)
-    return [(*r[:t], round(r[t] - t0, 6), *r[t + 1 :]) for r in rows]
+    return comparable_rows(run / STORE)
 
 
 @pytest.mark.slow

@@ -25,7 +25,7 @@ PIXEL_TOLERANCE = 0.5
 def run_commands(environment: str, commands: np.ndarray) -> list[tuple]:
     exp = load_experiment(JAMES, [f"environment={environment}"])
     with contextlib.ExitStack() as stack:
-        envs, _ = open_environments(exp, JAMES, [], True, stack)
+        envs = open_environments(exp, JAMES, [], True, stack)
         env = envs["reach"]
         rows = [(env.observe(), env.joint_positions(), None)]
         for u in commands:
@@ -108,6 +108,7 @@ def test_direct_threads_take_turns_in_robot_time():
 def test_direct_by_alias_or_dotted_name(name):
     exp = load_experiment(JAMES, [f"environment={name}", "epochs=1"])
     with contextlib.ExitStack() as stack:
-        envs, threads = open_environments(exp, JAMES, [], True, stack)
+        envs = open_environments(exp, JAMES, [], True, stack)
+        threads = envs.threads
         assert set(envs) == {"reach"} and type(envs["reach"]).__name__ == "DirectEnvironment"
         assert type(threads).__name__ == "DirectThreads"

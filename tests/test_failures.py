@@ -131,7 +131,7 @@ def test_record_with_no_robot_up_fails_naming_where_it_listened(tmp_path):
     endpoint, channel = sets[1].removeprefix("zenoh.listen=[").rstrip("]"), sets[3].removeprefix("can.bus.channel=")
     last = fails(["record", str(JAMES), "--out", str(out), "--duration", "2", *sets], status=3)
     assert last == (
-        f"confsm record: nothing received from robot james on {endpoint} and CAN bus virtual {channel} within 2 s "
+        f"confsm record: nothing received from robot james on {endpoint} and CAN bus local {channel} within 2 s "
         "(is its side up?); no file written"
     )
     assert not out.exists()
@@ -204,3 +204,32 @@ def test_a_replay_onto_a_port_in_use_is_one_line_naming_it(tmp_path):
         f"confsm: config error: robot james: field 'zenoh.listen': expected a free port (Address already in use), "
         f"got '{endpoint}'"
     )
+
+
+def test_a_full_disk_is_one_line_and_keeps_every_stored_step(tmp_path):
+    """The file-size limit stands in for a full disk (the sample store's write fails): one line naming the store,
+    exit 2, and every step committed before it still readable."""
+    import resource
+    import sqlite3
+
+    def limited() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails (EFBIG) instead of killing
+        resource.setrlimit(resource.RLIMIT_FSIZE, (60_000, 60_000))
+
+    sets = ["epochs=3", "steps_per_epoch=40", "iterations=5"]
+    done = subprocess.run(
+        [sys.executable, "-m", "confsm.cli", "run", str(PLANAR), "--out", str(tmp_path / "run")]
+        + [f"--set={s}" for s in sets],
+        preexec_fn=limited,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 2, done.stderr
+    assert "Traceback" not in done.stderr
+    assert done.stderr.strip().splitlines()[-1].startswith("confsm: run: the sample store: ")
+    con = sqlite3.connect(f"file:{tmp_path / 'run' / 'samples.sqlite'}?mode=ro", uri=True)
+    try:
+        assert con.execute("SELECT COUNT(*) FROM samples").fetchone()[0] > 0
+    finally:
+        con.close()

@@ -1,5 +1,6 @@
-"""The HAL environment without a bus: FixatedState (the reaching gaze counts only while fixation holds the hand
-at the image centres), and HalEnvironment.step with its error paths on a fake robot client (tests/fake_robot.py)."""
+"""The state readers (confsm/envs/state.py) on fake robot ports: FixatedState (the reaching gaze counts only while
+fixation holds the hand at the image centres), the marker in several views, the HAL's joint reads; and
+HalEnvironment.step with its error paths on a fake robot client (tests/fake_robot.py)."""
 
 from pathlib import Path
 
@@ -7,7 +8,9 @@ import numpy as np
 import pytest
 
 from confsm.config import StateConfig, TaskConfig, load_experiment
-from confsm.envs.hal import FixatedState, Fixation, HalEnvironment, HalRobot
+from confsm.envs.hal import HalEnvironment, HalRobot
+from confsm.envs.state import FixatedState, Fixation, JointState, MarkerState
+from confsm.envs.vision import MarkerConfig
 from confsm.evaluation.metrics import state_distance
 from drivers.can.motion_control import MotionControlError, MotionNotConfirmed
 from drivers.robot import load_robot
@@ -22,6 +25,8 @@ DIST = state_distance(FIXATION)  # pixels, mean over both views
 
 
 class FakeClock:
+    lockstep = False  # `drivers.clock.RobotTime`: a free-running robot
+
     def __init__(self):
         self.t, self.sleeps = 0.0, []
 
@@ -72,6 +77,32 @@ def test_a_lost_hand_is_not_fixated():
 
     st = FixatedState(Joints(), Lost(), Fixation(GOAL, DIST, within=10.0, wait=0.0, poll=0.2), clock)
     assert st.read_after(3.0) is None and clock.sleeps == []
+
+
+class Views:
+    """A robot port's images: the marker (a green square at x 50-59, y 100-109) in the views named `seen`."""
+
+    def __init__(self, seen):
+        self.seen, self.rendered = set(seen), []
+
+    def images_after(self, cameras, t):
+        for cam in cameras:
+            self.rendered.append(cam)
+            image = np.zeros((240, 320, 3), np.uint8)
+            if cam in self.seen:
+                image[100:110, 50:60] = (0, 255, 0)
+            yield image
+
+
+def test_the_marker_state_is_its_pixels_in_every_view():
+    views = Views({"left", "right"})
+    np.testing.assert_allclose(MarkerState(views, ["left", "right"], MarkerConfig()).read_after(0.0), [54.5, 104.5] * 2)
+
+
+def test_a_view_without_the_marker_ends_the_read():
+    views = Views({"right"})
+    assert MarkerState(views, ["left", "right"], MarkerConfig()).read_after(0.0) is None
+    assert views.rendered == ["left"]  # the direct robot renders no view it need not
 
 
 # ---------------------------------------------------------------- HalEnvironment.step on a fake robot client
@@ -154,6 +185,13 @@ def test_a_motion_error_that_is_not_a_missed_target_stops_the_run():
         env.step(np.array([1.0, 0.0]))
 
 
+def test_the_hal_reads_joints_from_broadcasts_stamped_after_t():
+    client = FakeRobotClient(load_robot(JAMES_ROBOT)).connect().configure().activate()
+    t = client.clock.now()  # the fake's broadcasts are stamped now: the read waits for the next one
+    np.testing.assert_allclose(JointState(HalRobot(client), "right_arm", REACH).read_after(t), [0.0, -30.0])
+    assert client.clock.sleeps == [t + 0.005]
+
+
 def test_hal_robot_builds_environments_on_the_activated_parts_of_a_client():
     exp = load_experiment(JAMES_EXP)
     assert HalRobot.parts(exp) == ["right_arm"]
@@ -169,3 +207,21 @@ def test_hal_robot_builds_environments_on_the_activated_parts_of_a_client():
     np.testing.assert_allclose(env.high, [45.0, 0.0])
     hal.close()
     assert client.stage == "closed" and client.parts["right_arm"].closed
+
+
+def test_a_step_past_a_coupled_limit_is_shortened_and_clipped():
+    """iCub's eye pans (version +- vergence / 2) stop at +-50 deg, which neither joint's own box knows: the
+    step is shortened along itself to the limit and said clipped; a step inside it is left as it is."""
+    from confsm.envs.hal import within_coupled
+    from drivers.can.config import CoupledLimit
+
+    eyes = [CoupledLimit({"v": 1.0, "g": 0.5}, -50.0, 50.0), CoupledLimit({"v": 1.0, "g": -0.5}, -50.0, 50.0)]
+    joints = ["t", "v", "g"]
+    q = np.array([0.0, 40.0, 10.0])  # left eye at 45 deg
+    u, clipped = within_coupled(q, np.array([2.0, 4.0, 4.0]), joints, eyes)  # left eye would go to 51 deg
+    assert clipped and np.allclose(u, np.array([2.0, 4.0, 4.0]) * 5 / 6)
+    assert abs((q + u) @ np.array([0.0, 1.0, 0.5]) - 50.0) < 1e-9
+    u, clipped = within_coupled(q, np.array([1.0, -3.0, 2.0]), joints, eyes)
+    assert not clipped and np.allclose(u, [1.0, -3.0, 2.0])
+    u, clipped = within_coupled(q, np.array([0.0, 9.0, 0.0]), ["t", "v", "x"], eyes)  # vergence not commanded
+    assert not clipped

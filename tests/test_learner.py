@@ -362,3 +362,51 @@ def test_best_arm7_variant_explores_in_episodes_and_scores_by_prediction():
         lr2.reach(env2, target, 25)
         errors.append(np.linalg.norm(env2.project(env2.joint_positions()) - target))
     assert np.median(errors) < 0.08
+
+
+@pytest.mark.parametrize("field, value, why", [("s", "[NaN, 3.0]", "not finite"), ("u", "[1e308, 0.0]", "outside")])
+def test_a_resume_refuses_a_stored_row_no_step_of_this_run_could_give(tmp_path, field, value, why):
+    """A row written by another hand after the last checkpoint (NaN, or finite and absurd) is refused in one
+    line naming it, before anything trains on it."""
+    from confsm.run.folder import RunFolderError
+
+    overrides = ["epochs=1", "steps_per_epoch=5", "iterations=20"]
+    cfg = load_experiment(PLANAR, overrides)
+    run_experiment(cfg, make_planar_envs(cfg), tmp_path, progress=False)
+    import sqlite3
+
+    con = sqlite3.connect(tmp_path / "samples.sqlite")
+    with con:
+        row = con.execute("SELECT * FROM samples ORDER BY id DESC LIMIT 1").fetchone()
+        cols = [r[1] for r in con.execute("PRAGMA table_info(samples)")]
+        new = dict(zip(cols, row, strict=True), id=None, epoch=2, step=0)
+        new[field] = value
+        con.execute(f"INSERT INTO samples VALUES ({', '.join('?' * len(cols))})", [new[c] for c in cols])
+    con.close()
+    cfg2 = load_experiment(PLANAR, ["epochs=2", *overrides[1:]])
+    with pytest.raises(RunFolderError, match=rf"sample reach/2/0: field {field} is {why}"):
+        run_experiment(cfg2, make_planar_envs(cfg2), tmp_path, resume=True, progress=False)
+
+
+def test_a_run_whose_fits_keep_diverging_stops_and_says_why(tmp_path):
+    """At a rate where every fit diverges (weights left unchanged), the run stops after
+    `network.diverged_fits_stop` epochs in a row, naming the task, instead of storing samples for nothing."""
+    from confsm.core.errors import TrainingDiverged
+
+    sets = ["epochs=6", "steps_per_epoch=10", "iterations=50", "tasks.reach.network.eta=1000000.0"]
+    sets.append("tasks.reach.network.divergence_retries=0")
+    cfg = load_experiment(PLANAR, sets)
+    with pytest.raises(TrainingDiverged, match="task reach: training diverged at every rate in 3 fits in a row"):
+        run_experiment(cfg, make_planar_envs(cfg), tmp_path / "run", progress=False)
+    with SampleStore(tmp_path / "run" / "samples.sqlite") as st:
+        assert st.count("reach") == 30  # three epochs' steps kept; the third fit stopped the run
+    done = subprocess.run(
+        [sys.executable, "-m", "confsm.cli", "run", str(PLANAR), "--out", str(tmp_path / "cli")]
+        + [f"--set={s}" for s in sets],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 1, done.stderr
+    assert done.stderr.strip().splitlines()[-1].startswith("confsm: task reach: training diverged")
+    assert "Traceback" not in done.stderr

@@ -166,7 +166,8 @@ def test_the_posture_options_run_on_a_plain_transition(arm, tmp_path):
     over = [*TINY, "epochs=2", "tasks.reach.network.context=posture", "tasks.reach.exploration.memory_start=true"]
     exp = load_experiment(arm, [*over, "tasks.reach.exploration.episode_steps=4", "tasks.reach.evaluation.kind=[]"])
     with contextlib.ExitStack() as stack:
-        envs, threads = open_environments(exp, arm, [], True, stack)
+        envs = open_environments(exp, arm, [], True, stack)
+        threads = envs.threads
         lines = run_experiment(exp, envs, tmp_path / "run", progress=False, threads=threads)
     assert lines[-1]["tasks"]["reach"]["samples"] == 20 and lines[-1]["tasks"]["reach"]["loss_phi"] is not None
 
@@ -200,7 +201,7 @@ def test_an_object_that_is_not_an_environment_is_refused(arm):
 def test_evaluators_are_named_in_config_built_in_and_own(arm):
     exp = load_experiment(arm, TINY)  # kind: [heldout, workspace, myarm:HomeReach]
     with contextlib.ExitStack() as stack:
-        envs, _ = open_environments(exp, arm, [], True, stack)
+        envs = open_environments(exp, arm, [], True, stack)
         evaluators = make_evaluators(exp, {}, envs)
         assert [type(e).__name__ for e in evaluators] == ["WorkspaceEvaluator", "HomeReach"]  # no held-out set yet
     planar = load_experiment(PLANAR, ["tasks.reach.evaluation.kind=heldout"])
@@ -217,7 +218,7 @@ def test_an_evaluator_serves_only_the_tasks_naming_it(arm):
         exp.tasks["reach"], evaluation=dataclasses.replace(exp.tasks["reach"].evaluation, kind=[])
     )
     with contextlib.ExitStack() as stack:
-        envs, _ = open_environments(exp, arm, [], True, stack)
+        envs = open_environments(exp, arm, [], True, stack)
         (ev,) = make_evaluators(exp, {}, envs)
         assert isinstance(ev, ForTasks)
         assert "home_reach_error" in ev(TaskLearner("reach", exp.tasks["reach"]), envs["reach"], 0)

@@ -10,9 +10,12 @@ import uuid
 from pathlib import Path
 
 import pytest
+from test_clock_liveliness import routed
 
-from confsm.run.robot_watch import EXIT_ROBOT_LOST
-from drivers.zenoh_session import free_tcp_endpoint
+from confsm.run.robot_watch import EXIT_ROBOT_LOST, RobotLost, RobotWatch
+from drivers.clock import Clock, ClockPublisher
+from drivers.liveliness import declare_alive
+from drivers.zenoh_session import ZenohConfig, free_tcp_endpoint, open_session
 from tests import helpers
 from tests.helpers import Lines, store_rows
 
@@ -116,6 +119,26 @@ def test_a_waiting_learner_goes_on_with_a_new_simulator(tmp_path):
     stored = rows(out / "samples.sqlite")
     assert [(e, s) for e, s, _ in stored] == [(e, s) for e in range(1, 5) for s in range(6)]
     assert len({r[2] for r in stored}) == 2
+
+
+def test_the_watch_cancels_the_waits_in_the_time_of_a_robot_that_vanished(session, zenoh_endpoint):
+    """No signal: the wait itself raises RobotLost (said) once the token is gone, before its 30 s timeout."""
+    peer = open_session(ZenohConfig(connect=[zenoh_endpoint]))
+    said: list[str] = []
+    watch = RobotWatch(session, "james", "exiting", say=said.append)
+    try:
+        token = declare_alive(peer, "james", "sim")
+        watch.find(20)
+        with Clock(session, "james", first_timeout=0.05) as clock, ClockPublisher(peer, "james") as pub:
+            routed(clock, pub)
+            watch.cancels(clock)
+            token.undeclare()
+            with pytest.raises(RobotLost) as lost:
+                clock.sleep_until(5.0, timeout=30)  # the robot's time stopped at 1.0
+        assert lost.value.said and str(lost.value) == f"{LOST}; exiting" and said == [str(lost.value)]
+    finally:
+        watch.close()
+        peer.close()
 
 
 def test_a_learner_without_a_robot_says_so_in_one_line(tmp_path):

@@ -1,4 +1,4 @@
-"""A routed deployment on loopback: a Zenoh router (`python -m drivers.security ROUTER.yaml --router EP`),
+"""A routed deployment on loopback: a Zenoh router (`python -m drivers.router ROUTER.yaml --router EP`),
 the simulator (`confsm sim`) and the learner (`confsm learn`) each a client of it, TLS, user/password and
 the ACL on. One robot and its learner; then two robots and two learners on one router, each learner
 granted only its own robot's keys.
@@ -139,7 +139,7 @@ def start_router(site: Path, pairs: str, tag: str) -> tuple[subprocess.Popen, st
     ep = free_tcp_endpoint()
     router = write_router(site, pairs, tag)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "drivers.security", str(router), "--router", ep], stdout=subprocess.PIPE, text=True
+        [sys.executable, "-m", "drivers.router", str(router), "--router", ep], stdout=subprocess.PIPE, text=True
     )
     line = readline(proc, 30)
     assert line.strip().endswith("ready"), line
@@ -290,7 +290,7 @@ def test_the_example_routed_configs_load_and_connect_through_their_router(tmp_pa
         assert cfg.zenoh.mode == "client" and cfg.zenoh.listen == [] and cfg.zenoh.security.cfg.auth.user == h
         assert "127.0.0.1:7447" in cfg.can.bus["zenoh_config"]  # the example's loopback router
     proc = subprocess.Popen(
-        [sys.executable, "-m", "drivers.security", str(tmp_path / "router.yaml"), "--router", ep],
+        [sys.executable, "-m", "drivers.router", str(tmp_path / "router.yaml"), "--router", ep],
         stdout=subprocess.PIPE,
         text=True,
     )

@@ -567,7 +567,7 @@ def test_a_router_with_the_robot_security_routes_the_authorised_and_refuses_the_
     router_ep = free_tcp_endpoint()
     tls_ep = router_ep.replace("tcp/", "tls/")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "drivers.security", robot.zenoh.security.source, "--router", router_ep],
+        [sys.executable, "-m", "drivers.router", robot.zenoh.security.source, "--router", router_ep],
         stdout=subprocess.PIPE,
         text=True,
     )

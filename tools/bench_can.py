@@ -1,18 +1,20 @@
 """Benchmark the CAN transports: lossless throughput and command latency, next to a real 1 Mbit/s bus.
 
-    .venv/bin/python tools/bench_can.py [--transports virtual zenoh router] [--router] [--duration 1.0] [--samples 200]
+    .venv/bin/python tools/bench_can.py [--transports local virtual zenoh router] [--router] [--duration 1.0]
+        [--samples 200]
 
 Throughput: 8-byte standard frames, offered at fixed rates in 1 ms bursts (as a card rack
 sends) for `--duration` seconds each, then unpaced (as fast as the sender goes, bounded
-count). `virtual`: sender and receiver threads in one process. `zenoh`: the receiver in a
-second process, given only the channel; frames sent one `send` at a time, and each 1 ms
-burst as one `send_many`. `router` (or `--router`): the same as `zenoh`, but both ends are Zenoh
+count). `local` (this project's in-process bus) and `virtual` (python-can's): sender and receiver
+threads in one process. `zenoh`: the receiver in a second process, given only the channel. Frames
+go one `send` at a time and, where the bus declares it (`local`, `zenoh`), each 1 ms burst as one
+`send_many`. `router` (or `--router`): the same as `zenoh`, but both ends are Zenoh
 clients of a router process on loopback (`mode: client`, as in docs/deployment.md), so every frame
 takes the router hop. A run is lossless when every frame arrives, in order; a rate is
 sustained when it is lossless and the sender kept to within 5 % of it.
 
-Latency: emulated cards (a rack thread for `virtual`, `python -m drivers.can.card_server` in
-another process for `zenoh`); the host sends, on a raw bus, a GET_ENCODER_POSITION query
+Latency: emulated cards (a rack thread for `local` and `virtual`, `python -m drivers.can.card_server`
+in another process for `zenoh`); the host sends, on a raw bus, a GET_ENCODER_POSITION query
 (time to its reply) and a POSITION_MOVE (time to the first POSITION broadcast that moved
 toward the target: up to one 5 ms broadcast period of it is the card's schedule, not the bus).
 
@@ -41,7 +43,7 @@ import numpy as np
 import yaml
 
 from drivers.can import protocol as p
-from drivers.can.bus import make_bus
+from drivers.can.bus import BurstSender, make_bus
 from drivers.can.card import cards_for
 from drivers.can.config import JointConfig
 from drivers.can.rack import CardRack
@@ -54,6 +56,7 @@ RATES = (2_000, 5_000, 9_009, 20_000, 40_000, 80_000)
 UNPACED_FRAMES = 100_000
 DATA, START, END, PING, PONG = 0x100, 0x7E0, 0x7E1, 0x7F0, 0x7F1
 WAIT = 30.0
+IN_PROCESS = ("local", "virtual")  # transports whose two ends are threads of this process
 JOINT = JointConfig("bench", board=1, channel=0, ticks_per_deg=11.375, min=-90.0, max=90.0, ref_speed=90.0)
 
 
@@ -102,7 +105,7 @@ def start_router() -> tuple[subprocess.Popen, str]:
 
 
 def bus_config(transport: str, channel: str, router: str | None = None) -> dict:
-    cfg = {"interface": "virtual" if transport == "virtual" else "zenoh", "channel": channel}
+    cfg = {"interface": transport if transport in IN_PROCESS else "zenoh", "channel": channel}
     if router is not None:
         cfg["zenoh_config"] = json.dumps({"mode": "client", "connect": {"endpoints": [router]}})
     return cfg
@@ -171,15 +174,18 @@ def sync(bus: can.BusABC) -> None:
         pass
 
 
+def modes(bus: can.BusABC) -> list[tuple[str, Callable[[list[can.Message]], None]]]:
+    """How a burst goes out: one `send` per frame, and one `send_many` where the bus declares it."""
+    out = [("send", lambda batch: [bus.send(m) for m in batch])]
+    return [*out, ("send_many", bus.send_many)] if isinstance(bus, BurstSender) else out
+
+
 def throughput(transport: str, duration: float) -> list[tuple[str, float | None, float, dict]]:
     """Rows of (mode, offered, achieved, receiver summary)."""
     rows = []
     channel = f"bench-{uuid.uuid4().hex[:12]}"
-    if transport == "virtual":
-        tx, rx = (
-            make_bus({"interface": "virtual", "channel": channel}),
-            make_bus({"interface": "virtual", "channel": channel}),
-        )
+    if transport in IN_PROCESS:
+        tx, rx = make_bus(bus_config(transport, channel)), make_bus(bus_config(transport, channel))
         results: queue.Queue[dict] = queue.Queue()
         stop = threading.Event()
 
@@ -193,10 +199,13 @@ def throughput(transport: str, duration: float) -> list[tuple[str, float | None,
         thread = threading.Thread(target=receive, daemon=True)
         thread.start()
         try:
-            for run, rate in enumerate((*RATES, None)):
-                n = UNPACED_FRAMES if rate is None else int(rate * duration)
-                achieved = offer(lambda batch: [tx.send(m) for m in batch], run, n, rate)
-                rows.append(("send", rate, achieved, results.get(timeout=WAIT)))
+            run = 0
+            for mode, send in modes(tx):
+                for rate in (*RATES, None):
+                    n = UNPACED_FRAMES if rate is None else int(rate * duration)
+                    achieved = offer(send, run, n, rate)
+                    rows.append((mode, rate, achieved, results.get(timeout=WAIT)))
+                    run += 1
         finally:
             stop.set()
             thread.join(WAIT)
@@ -216,7 +225,7 @@ def throughput(transport: str, duration: float) -> list[tuple[str, float | None,
         bus = make_bus(bus_config(transport, channel, ep))
         sync(bus)
         run = 0
-        for mode, send in (("send", lambda batch: [bus.send(m) for m in batch]), ("send_many", bus.send_many)):
+        for mode, send in modes(bus):
             for rate in (*RATES, None):
                 n = UNPACED_FRAMES if rate is None else int(rate * duration)
                 achieved = offer(send, run, n, rate)
@@ -299,7 +308,7 @@ def latency(transport: str, samples: int) -> tuple[list[float], list[float]]:
 
 
 def _latency(transport: str, channel: str, cfg: dict, samples: int) -> tuple[list[float], list[float]]:
-    if transport == "virtual":
+    if transport in IN_PROCESS:
         cards_bus, host = make_bus(cfg), make_bus(cfg)
         rack = CardRack(cards_bus, cards_for([JOINT]))
         try:
@@ -340,7 +349,7 @@ def _latency(transport: str, channel: str, cfg: dict, samples: int) -> tuple[lis
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--transports", nargs="+", choices=["virtual", "zenoh", "router"], default=["virtual", "zenoh"])
+    ap.add_argument("--transports", nargs="+", choices=[*IN_PROCESS, "zenoh", "router"], default=[*IN_PROCESS, "zenoh"])
     ap.add_argument("--router", action="store_true", help="also zenoh through a router (transport 'router')")
     ap.add_argument("--duration", type=float, default=1.0, help="seconds per offered rate")
     ap.add_argument("--samples", type=int, default=200, help="latency samples per transport")

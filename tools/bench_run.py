@@ -25,10 +25,8 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import json
 import os
 import signal
-import sqlite3
 import subprocess
 import sys
 import tempfile
@@ -43,6 +41,8 @@ import numpy as np  # noqa: E402
 
 from confsm import cli  # noqa: E402
 from confsm.config import load_experiment  # noqa: E402
+from confsm.run.folder import STORE, read_metrics  # noqa: E402
+from confsm.run.store import comparable_rows  # noqa: E402
 
 PHASES = ("explore_s", "learn_s", "eval_s")
 
@@ -58,7 +58,7 @@ def run_confsm(exp: Path, out: Path, sets: list[str]) -> tuple[dict, float]:
     wall = time.perf_counter() - t0
     if rc not in (0, None):
         raise SystemExit(f"bench_run: confsm {' '.join(argv)} exited {rc}")
-    lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    lines = read_metrics(out)
     return {p: sum(m[p] for m in lines) for p in PHASES}, wall
 
 
@@ -98,19 +98,6 @@ def daemon_pair(exp: Path, robot: Path, out: Path, sets: list[str]) -> float:
         sim.send_signal(signal.SIGINT)
         sim.wait()
     return wall
-
-
-def stored(run: Path) -> list[tuple]:
-    """A run's samples but the robot instance, time from its first step (each simulator has its own epoch)."""
-    con = sqlite3.connect(f"file:{run / 'samples.sqlite'}?mode=ro", uri=True)
-    try:
-        cols = [r[1] for r in con.execute("PRAGMA table_info(samples)") if r[1] not in ("id", "robot")]
-        rows = con.execute(f"SELECT {', '.join(cols)} FROM samples ORDER BY task, epoch, step").fetchall()
-    finally:
-        con.close()
-    t = cols.index("time")
-    t0 = min((r[t] for r in rows), default=0.0)
-    return [(*r[:t], round(r[t] - t0, 6), *r[t + 1 :]) for r in rows]
 
 
 def learner_alone(exp_path: Path, sets: list[str], run_dir: Path) -> dict:
@@ -202,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.pair:
         wall_emb = embedded_process(exp_path, base / "embedded", sets)
         wall_pair = daemon_pair(exp_path, (exp_path.parent / exp.robot).resolve(), base / "pair", sets)
-        same = stored(base / "pair") == stored(base / "embedded")
+        same = comparable_rows(base / "pair" / STORE) == comparable_rows(base / "embedded" / STORE)
         print(f"(e) confsm run, a process: {wall_emb:.2f} s; (d) confsm sim + confsm learn: {wall_pair:.2f} s")
         print(f"daemon pair / embedded: {wall_pair / wall_emb:.2f}x; the same samples: {'yes' if same else 'NO'}")
     return 0

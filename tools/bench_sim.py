@@ -23,6 +23,7 @@ import uuid
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("LP_NUM_THREADS", "0")  # as `python -m sim_bridge.daemon` renders (its RENDERING)
 
 from drivers.camera import CameraSubscriber, frames_after  # noqa: E402
 from drivers.clock import Clock  # noqa: E402

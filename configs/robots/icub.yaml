@@ -6,7 +6,7 @@
 name: icub
 driver: sim_bridge.daemon:SimBridge
 can:
-  bus: {interface: virtual, channel: icub}
+  bus: {interface: local, channel: icub}
   parts:
     head:
       joints:
@@ -16,6 +16,11 @@ can:
         - {name: eyes_tilt, board: 2, channel: 1, ticks_per_deg: 22.75, min: -35.0, max: 15.0, home: 0.0, ref_speed: 100.0}
         - {name: eyes_version, board: 3, channel: 0, ticks_per_deg: 22.75, min: -50.0, max: 50.0, home: 0.0, ref_speed: 100.0}
         - {name: eyes_vergence, board: 3, channel: 1, ticks_per_deg: -22.75, min: 0.0, max: 50.0, home: 5.0, ref_speed: 100.0}
+      # Each eye's pan stops at +-50 deg (sim_bridge/models/icub.py EYE_RANGES): left = version + vergence / 2,
+      # right = version - vergence / 2. The cards' boxes do not know it; the learner's step keeps it (clipped).
+      coupled_limits:
+        - {weights: {eyes_version: 1.0, eyes_vergence: 0.5}, min: -50.0, max: 50.0}
+        - {weights: {eyes_version: 1.0, eyes_vergence: -0.5}, min: -50.0, max: 50.0}
     right_arm:
       joints:
         - {name: r_shoulder_pitch, board: 4, channel: 0, ticks_per_deg: 11.375, min: -95.5, max: 10.0, home: -40.0}

@@ -5,7 +5,7 @@
 name: james
 driver: sim_bridge.daemon:SimBridge
 can:
-  bus: {interface: virtual, channel: james}
+  bus: {interface: local, channel: james}
   parts:
     right_arm:
       joints:

@@ -1,5 +1,5 @@
 # A Zenoh router for one James robot and its learner (docs/deployment.md), loopback ports:
-#   python -m drivers.security configs/routed/router.yaml --router tcp/127.0.0.1:7447
+#   python -m drivers.router configs/routed/router.yaml --router tcp/127.0.0.1:7447
 # On a site: the router host's address instead of 127.0.0.1 (and in every client's connect).
 # certs/ and secrets/ next to this file: see docs/security.md, "Making the certificates".
 # The router alone holds the credentials file and enforces the ACL; robot and learner only connect.

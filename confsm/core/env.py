@@ -15,7 +15,7 @@ start against the options and evaluators a run uses, `confsm.compose.check_envir
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
@@ -137,3 +137,59 @@ class FreeThreads:
     @contextlib.contextmanager
     def participant(self, key: str) -> Iterator[None]:
         yield
+
+
+class World(Protocol):
+    """The robot side's whole state at a stop (a simulated world in lockstep: physics, cards, cameras, time).
+
+    Fetched at each checkpoint, while every task thread is idle (a lockstep world stands still then), and
+    loaded into the robot side before a resumed run's environments connect to it."""
+
+    loaded: bytes | None  # the state loaded before the environments connected (None: none was)
+
+    def fetch(self) -> bytes | None:
+        """The state now; None when the robot side cannot give it (a real robot)."""
+
+    def load(self, state: bytes) -> None:
+        """Start the world from `state` when the learner's clock attaches; `loaded` stays None if it cannot."""
+
+
+class RobotCheck(Protocol):
+    """The watch on a robot side (`confsm.run.robot_watch.RobotWatch`) as a run sees it."""
+
+    def check(self) -> None:
+        """Raise `RobotLost` if the robot side has vanished."""
+
+
+class Environments(Mapping[str, Environment]):
+    """What an environment factory gives: {task: Environment}, with what a run needs of them together.
+
+    `threads` says how the tasks' threads share the robot (default `FreeThreads`), `watch` is the watch on
+    the robot side (None: nothing to watch), `world` the robot side's state saved with each checkpoint
+    (None: none). `close()` releases them; by default each environment's `close`. A factory may return a
+    plain mapping: it is taken as `Environments(mapping)`.
+    """
+
+    def __init__(
+        self,
+        envs: Mapping[str, Environment],
+        threads: TaskThreads | None = None,
+        watch: RobotCheck | None = None,
+        world: World | None = None,
+    ) -> None:
+        self._envs = dict(envs)
+        self.threads: TaskThreads = threads if threads is not None else FreeThreads()
+        self.watch, self.world = watch, world
+
+    def __getitem__(self, name: str) -> Environment:
+        return self._envs[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._envs)
+
+    def __len__(self) -> int:
+        return len(self._envs)
+
+    def close(self) -> None:
+        for env in self._envs.values():
+            env.close()

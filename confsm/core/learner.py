@@ -28,6 +28,7 @@ from confsm.config import NetworkConfig, TaskConfig
 from confsm.core.baselines import BASELINE_MODES, NearestNeighbourModel, NNBaseline
 from confsm.core.confidence import ConfidenceMap, GlobalConfidence, normalised
 from confsm.core.env import Environment, Transition
+from confsm.core.errors import TrainingDiverged
 from confsm.core.exploration import Choice, Explorer
 from confsm.core.mlp import Bounds, MLPBank, Scaler, SensorimotorModels, fit_with_retries, model_scalers
 from confsm.core.state_space import command_box, s_space_command
@@ -202,6 +203,7 @@ class TaskLearner:
         self.total_steps = 0
         self.epoch_stats = self._zero_stats()
         self.last_eta: float | None = None  # the rate the last fit ran at (below eta after a divergence)
+        self.diverged_fits = 0  # fits in a row that diverged at every rate
 
     @staticmethod
     def _zero_stats() -> dict[str, int]:
@@ -398,6 +400,17 @@ class TaskLearner:
             self.last_eta = self.models.fit(s, u, ds, np.array(self._q), iterations, self.train_rng)
         elif self._s:
             self.last_eta = self.models.fit(*self.samples(), iterations, self.train_rng)
+        else:
+            return
+        diverged = self.models.bank is not None and self.last_eta == 0.0  # a local linear model has no rate
+        self.diverged_fits = self.diverged_fits + 1 if diverged else 0
+        stop = self.cfg.network.diverged_fits_stop
+        if stop and self.diverged_fits >= stop:
+            raise TrainingDiverged(
+                f"confsm: task {self.name}: training diverged at every rate in {self.diverged_fits} fits in a row "
+                f"on {self.n_samples} samples (weights unchanged since); the run stops "
+                "(network.eta, network.diverged_fits_stop)"
+            )
 
     def metrics(self) -> dict:
         losses = {"phi": None, "psi": None}
@@ -448,6 +461,7 @@ class TaskLearner:
             "given_up": sorted(self.control.index(c) for c in ex.given_up),
             "pursuit": pursuit,
             "last_eta": self.last_eta,
+            "diverged_fits": self.diverged_fits,
             "explore_rng": self.explore_rng.bit_generator.state,
             "train_rng": self.train_rng.bit_generator.state,
             "total_steps": self.total_steps,
@@ -472,6 +486,7 @@ class TaskLearner:
             goal, cell, left = pursuit
             ex.pursuit = (np.asarray(goal, float), None if cell is None else self.control.unravel(cell), int(left))
         self.last_eta = d.get("last_eta")
+        self.diverged_fits = int(d.get("diverged_fits", 0))  # absent from checkpoints written before it was kept
         self.explore_rng.bit_generator.state = d["explore_rng"]
         self.train_rng.bit_generator.state = d["train_rng"]
         self.total_steps = 0  # recounted by add_sample/apply while the store is read back

@@ -11,166 +11,84 @@ world advancing only while all of them wait.
 
 from __future__ import annotations
 
-import contextlib
-import threading
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from confsm.core.env import Environment, Transition
-from confsm.envs.hal import Fixation, past_limits
-from confsm.envs.vision import Detection, MarkerConfig, detect_marker
+from confsm.core.env import Environment, Environments, Transition
+from confsm.envs.hal import past_limits, within_coupled
+from confsm.envs.state import FixatedState, Fixation, JointState, MarkerState, StateReader
+from confsm.envs.vision import MarkerConfig
 from drivers.config import from_dict
 from drivers.robot import RobotConfig, load_object, load_robot
+from drivers.turns import Turns, Wait
 
 DIRECT_ROBOT = "sim_bridge.direct:DirectRobot"  # the world, loaded by name
 
 
-class DirectThreads:
-    """`confsm.core.env.TaskThreads` and the robot clock of a direct robot: the tasks' threads run one at a
-    time; when the running one waits, the ready one with the smallest key runs, and when none is
-    ready the world advances to the earliest deadline (as a lockstep robot's `drivers.clock.Clock`)."""
+class DirectThreads(Turns):
+    """`confsm.core.env.TaskThreads` and the robot clock of a direct robot: the tasks' threads take turns
+    (`drivers.turns.Turns`, as on a lockstep robot's `drivers.clock.Clock`); when none is ready, the world
+    advances to the earliest deadline and the thread waiting for it runs."""
 
     def __init__(self, robot: Any):
+        super().__init__()
         self.robot = robot
-        self._cond = threading.Condition(threading.Lock())
-        me = threading.get_ident()
-        self._keys: dict[int, str] = {me: ""}
-        self._holder: int | None = me
-        self._waits: dict[int, tuple[float | None, str]] = {}  # ident -> (world deadline or None: ready, key)
-        self._joining = 0
 
     def now(self) -> float:
         return self.robot.now
 
-    def _schedule(self) -> None:
-        """Hand the turn on; lock held."""
-        if self._holder is not None or self._joining or not self._waits:
-            return
-        t = self.robot.world.time
-        ready = [(k, i) for i, (u, k) in self._waits.items() if u is None or u <= t + 1e-9]
-        if ready:
-            ident = min(ready)[1]
-        else:
-            until, _, ident = min((u, k, i) for i, (u, k) in self._waits.items())
-            self.robot.advance_to(until)
-        del self._waits[ident]
-        self._holder = ident
-        self._cond.notify_all()
+    def _due(self, w: Wait) -> bool:
+        return w.until <= self.robot.world.time + 1e-9
 
-    def _wait_turn(self, me: int) -> None:
-        self._schedule()
-        while self._holder != me:
-            self._cond.wait()
+    def _stalled(self) -> int | None:
+        if not self._waits:
+            return None
+        until, _, ident = min((w.until, w.key, i) for i, w in self._waits.items())
+        self.robot.advance_to(until)
+        return ident
 
     def sleep_until(self, t_robot: float) -> None:
         """Block until robot time `t_robot` (the world advances once every task thread waits)."""
-        me = threading.get_ident()
         with self._cond:
-            if me not in self._keys:  # not a participant: nothing to share the world with
+            if not self._participates():  # nothing to share the world with
                 self.robot.advance_to(t_robot - self.robot.epoch)
                 return
-            self._waits[me] = (t_robot - self.robot.epoch, self._keys[me])
-            self._holder = None
-            self._wait_turn(me)
-
-    @contextlib.contextmanager
-    def fork(self, n: int) -> Iterator[None]:
-        me = threading.get_ident()
-        with self._cond:
-            key = self._keys.pop(me, None)
-            if self._holder == me:
-                self._holder = None
-            self._joining += n
-        try:
-            yield
-        finally:
-            with self._cond:
-                if key is not None:
-                    self._keys[me] = key
-                    self._waits[me] = (None, key)
-                    self._wait_turn(me)
-
-    @contextlib.contextmanager
-    def participant(self, key: str) -> Iterator[None]:
-        me = threading.get_ident()
-        with self._cond:
-            self._joining -= 1
-            self._keys[me] = key
-            self._waits[me] = (None, key)
-            self._wait_turn(me)
-        try:
-            yield
-        finally:
-            with self._cond:
-                del self._keys[me]
-                self._waits.pop(me, None)
-                if self._holder == me:
-                    self._holder = None
-                self._schedule()
+            self._wait_turn(Wait(t_robot - self.robot.epoch))  # in world time, as the world compares
 
 
-class MarkerState:
-    """The marker's pixel position in each camera, concatenated; None if any view misses it."""
+class DirectPort:
+    """The state readers' robot port (`confsm.envs.state.RobotPort`) on the direct robot.
 
-    def __init__(
-        self,
-        robot: Any,
-        cameras: list[str],
-        marker: MarkerConfig,
-        detect: Callable[[np.ndarray, MarkerConfig], Detection | None],
-    ):
-        self.robot, self.cameras, self.marker, self.detect = robot, cameras, marker, detect
+    It reads the world as it is: a task thread reads after a time it has waited for, and the world never
+    runs ahead of a waiting thread, so the world is at that time.
+    """
 
-    def read(self) -> np.ndarray | None:
-        out = []
-        for cam in self.cameras:
-            det = self.detect(self.robot.render(cam), self.marker)
-            if det is None:
-                return None
-            out += [det.x, det.y]
-        return np.array(out)
+    def __init__(self, robot: Any, threads: DirectThreads):
+        self.robot, self.threads = robot, threads
 
+    def images_after(self, cameras: Sequence[str], t: float) -> Iterator[np.ndarray]:
+        # Rendered as the reader asks: once a view misses the marker, the views after it are not rendered.
+        return (self.robot.render(cam) for cam in cameras)
 
-class JointState:
-    """Encoder angles of some joints (iCub reaching: the eyes)."""
+    def joints_after(self, part: str, joints: Sequence[str], t: float) -> np.ndarray:
+        return self.robot.encoders(joints)  # the direct robot names its joints robot-wide, not per part
 
-    def __init__(self, robot: Any, joints: list[str]):
-        self.robot, self.joints = robot, joints
-
-    def read(self) -> np.ndarray:
-        return self.robot.encoders(self.joints)
-
-
-class FixatedState:
-    """A joint state read only once another task's marker state is at its goal, as `fixation` says (as
-    confsm.envs.hal.FixatedState)."""
-
-    def __init__(self, joints: JointState, marker: MarkerState, fixation: Fixation, threads: DirectThreads):
-        self.joints, self.marker, self.fixation, self.threads = joints, marker, fixation, threads
-
-    def read(self) -> np.ndarray | None:
-        fx = self.fixation
-        t = self.threads.now()
-        deadline = t + fx.wait
-        while not fx.holds(self.marker.read()):
-            if t >= deadline:
-                return None
-            t = min(t + fx.poll, deadline)
-            self.threads.sleep_until(t)
-        return self.joints.read()
+    def sleep_until(self, t: float) -> None:
+        self.threads.sleep_until(t)
 
 
 class DirectEnvironment(Environment):
     """One task's motor group and state on the direct robot (implements `confsm.core.env.Environment`; no
     capabilities, as the HAL's)."""
 
-    def __init__(self, task: Any, interval: float, robot: Any, state: Any, threads: DirectThreads):
+    def __init__(self, task: Any, interval: float, robot: Any, state: StateReader, threads: DirectThreads):
         self.task, self.interval, self.robot, self.state, self.threads = task, interval, robot, state, threads
         self.joints = list(task.joints)
         self.state_dim, self.motor_dim = task.state_dim, task.motor_dim
+        self.coupled = robot.cfg.can.parts[task.part].coupled_limits
         cfg = robot.joint_cfg
         self.low = np.array([cfg[n].min for n in self.joints])
         self.high = np.array([cfg[n].max for n in self.joints])
@@ -178,7 +96,7 @@ class DirectEnvironment(Environment):
         self._last: np.ndarray | None = None
 
     def observe(self) -> np.ndarray | None:
-        self._last = self.state.read()
+        self._last = self.state.read_after(self.threads.now())
         return self._last
 
     def joint_positions(self) -> np.ndarray:
@@ -187,7 +105,7 @@ class DirectEnvironment(Environment):
     def _move(self, target: np.ndarray) -> float:
         """Move, wait for the motion and the rest of the interval; the robot time the command was sent."""
         t0 = self.threads.now()
-        done = self.robot.position_move(self.joints, target) + self.robot.epoch
+        done = self.robot.position_move(target, self.joints) + self.robot.epoch
         self.threads.sleep_until(max(done, t0 + self.interval))
         return t0
 
@@ -195,10 +113,11 @@ class DirectEnvironment(Environment):
         u = np.asarray(u, dtype=float)
         s = self._last if self._last is not None else self.observe()
         q = self.joint_positions()
-        target = q + u  # as asked: the robot's card axes stop a joint at its limit, as on the HAL
-        clipped = past_limits(target, self.low, self.high)
+        step, coupled = within_coupled(q, u, self.joints, self.coupled)
+        target = q + step  # as asked: the robot's card axes stop a joint at its limit, as on the HAL
+        clipped = coupled or past_limits(target, self.low, self.high)
         t0 = self._move(target)
-        s_next = self.state.read()
+        s_next = self.state.read_after(self.threads.now())
         self._last = s_next
         # What the joints did, as the HAL measures it (whole encoder ticks), not what was asked.
         done = self.joint_positions() - q
@@ -212,7 +131,7 @@ class DirectEnvironment(Environment):
         """The robot is shared between tasks and owned by `DirectEnvironments`."""
 
 
-class DirectEnvironments(Mapping):
+class DirectEnvironments(Environments):
     """The environment factory `environment: direct` names: {task: DirectEnvironment} on one world.
 
     `exp.robot` (relative to the experiment file) is the robot config, with `exp.robot_overrides`;
@@ -224,8 +143,9 @@ class DirectEnvironments(Mapping):
             robot = load_robot(Path(exp_path).parent / exp.robot, list(exp.robot_overrides))
         self.robot = load_object(DIRECT_ROBOT)(robot)
         self.threads = DirectThreads(self.robot)
+        self.port = DirectPort(self.robot, self.threads)
         try:
-            self._envs = {name: self._environment(exp, name) for name in exp.tasks}
+            super().__init__({name: self._environment(exp, name) for name in exp.tasks}, self.threads)
         except BaseException:
             self.robot.close()
             raise
@@ -243,30 +163,22 @@ class DirectEnvironments(Mapping):
                 cams = sorted(self.robot.cfg.cameras)
                 raise KeyError(f"robot {self.robot.cfg.name} has no camera {cam!r} (cameras: {cams})")
         marker = from_dict(MarkerConfig, st.marker_params, path=f"tasks.{name}.state.marker_params")
-        return MarkerState(self.robot, list(st.cameras), marker, detect_marker)
+        return MarkerState(self.port, list(st.cameras), marker)
 
     def _environment(self, exp: Any, name: str) -> DirectEnvironment:
         task = exp.tasks[name]
         self._enable_part(task.part)  # the HAL sets position mode on every board of a part it opens
         st = task.state
+        state: StateReader
         if st.kind == "marker":
             state = self._marker(exp, name)
         else:
             self._enable_part(st.part)
-            state = JointState(self.robot, list(st.joints))
+            state = JointState(self.port, st.part, list(st.joints))
             if st.fixated_within is not None:
                 marker = self._marker(exp, exp.settlers()[name])
-                state = FixatedState(state, marker, Fixation.of(exp, name), self.threads)
+                state = FixatedState(state, marker, Fixation.of(exp, name), self.port)
         return DirectEnvironment(task, exp.interval(name), self.robot, state, self.threads)
-
-    def __getitem__(self, name: str) -> DirectEnvironment:
-        return self._envs[name]
-
-    def __iter__(self):
-        return iter(self._envs)
-
-    def __len__(self) -> int:
-        return len(self._envs)
 
     def close(self) -> None:
         self.robot.close()

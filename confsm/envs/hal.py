@@ -10,15 +10,15 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 
 from confsm.config import ExperimentConfig, TaskConfig
 from confsm.core.env import Environment, Transition
-from confsm.core.state_space import Distance, state_distance
-from confsm.envs.vision import MarkerConfig, detect_marker
+from confsm.envs.state import FixatedState, Fixation, JointState, MarkerState, StateReader
+from confsm.envs.vision import MarkerConfig
 from drivers.camera import CameraSubscriber, frames_after
+from drivers.can.config import CoupledLimit
 from drivers.can.motion_control import MotionControl, MotionControlError, MotionNotConfirmed
 from drivers.clock import RobotTime
 from drivers.config import from_dict
@@ -38,85 +38,29 @@ def past_limits(target: np.ndarray, low: np.ndarray, high: np.ndarray) -> bool:
     return bool(np.any((target < low - CLIP_TOLERANCE_DEG) | (target > high + CLIP_TOLERANCE_DEG)))
 
 
+def within_coupled(
+    q: np.ndarray, u: np.ndarray, joints: Sequence[str], limits: Sequence[CoupledLimit]
+) -> tuple[np.ndarray, bool]:
+    """The step `u` from `q` (degrees, in `joints` order) shortened along itself so that its target keeps every
+    coupled limit of the commanded joints (which no card's own box knows), and whether it had to be: such a
+    step is clipped, as one past a joint's limit, instead of ending short of a target no joint can reach."""
+    index = {n: i for i, n in enumerate(joints)}
+    scale = 1.0
+    for lim in limits:
+        if not set(lim.weights) <= set(index):
+            continue  # a joint of it is not commanded here: nothing this step can break
+        w = np.zeros(len(joints))
+        for name, weight in lim.weights.items():
+            w[index[name]] = weight
+        now, du = float(w @ q), float(w @ u)
+        for bound, side in ((lim.max, 1.0), (lim.min, -1.0)):
+            if side * (now + du - bound) > CLIP_TOLERANCE_DEG and side * du > 0:
+                scale = min(scale, max(0.0, side * (bound - now) / (side * du)))
+    return (u * scale, True) if scale < 1.0 else (u, False)
+
+
 # The wall-clock bounds on waiting for the robot live with the robot client (drivers/robot_client.py).
 HalTimeouts = ClientTimeouts
-
-
-class MarkerState:
-    """State = marker pixel position (x, y) in each camera, concatenated; None if any view misses it."""
-
-    def __init__(self, cameras: list[CameraSubscriber], marker: MarkerConfig, timeout: float):
-        self.cameras, self.marker, self.timeout = cameras, marker, timeout
-
-    def read_after(self, t: float) -> np.ndarray | None:
-        out = []
-        for frame in frames_after(self.cameras, t, self.timeout):
-            det = detect_marker(frame.image, self.marker)
-            if det is None:
-                return None
-            out += [det.x, det.y]
-        return np.array(out)
-
-
-class JointState:
-    """State = encoder angles of some joints (iCub reaching: the eyes' version, tilt, vergence)."""
-
-    def __init__(self, motion: MotionControl, joints: list[str], clock: RobotTime, timeout: float):
-        self.motion, self.joints, self.clock, self.timeout = motion, joints, clock, timeout
-
-    def read_after(self, t: float) -> np.ndarray:
-        # The broadcasts come every 5 ms robot time: wait for one stamped after t.
-        pos, stamps = self.motion.encoders(self.joints)
-        wait = 0.005
-        while stamps.min() <= t:
-            self.clock.sleep_until(t + wait, timeout=self.timeout)
-            pos, stamps = self.motion.encoders(self.joints)
-            wait *= 2
-        return pos
-
-
-@dataclass(frozen=True)
-class Fixation:
-    """When a fixated joint state is read: once `dist(marker, goal) <= within`, the marker looked at every
-    `poll` robot seconds for up to `wait` (the HAL's and the direct robot's `FixatedState`)."""
-
-    goal: Sequence[float]
-    dist: Distance
-    within: float
-    wait: float
-    poll: float
-
-    @classmethod
-    def of(cls, exp: ExperimentConfig, task: str) -> Fixation:
-        """`task`'s fixation: its settler's marker at the settler's goal, looked at every settler step."""
-        f, st = exp.settlers()[task], exp.tasks[task].state
-        dist = state_distance(exp.tasks[f])  # pixels, mean over the cameras
-        return cls(exp.tasks[f].exploration.goal_state, dist, st.fixated_within, st.fixated_wait, exp.interval(f))
-
-    def holds(self, m: np.ndarray | None) -> bool:
-        return m is not None and float(self.dist(m, np.asarray(self.goal, float))) <= self.within
-
-
-class FixatedState:
-    """A joint state read only while another task's marker state is at its goal (iCub reaching: the
-    gaze is where the hand is only while fixation holds the hand at the image centres).
-
-    After `t` the marker is looked at as `fixation` says; the joints are read once it holds, else the
-    state is None.
-    """
-
-    def __init__(self, joints: JointState, marker: MarkerState, fixation: Fixation, clock: RobotTime):
-        self.joints, self.marker, self.fixation, self.clock = joints, marker, fixation, clock
-
-    def read_after(self, t: float) -> np.ndarray | None:
-        fx = self.fixation
-        deadline = t + fx.wait
-        while not fx.holds(self.marker.read_after(t)):
-            if t >= deadline:
-                return None
-            t = min(t + fx.poll, deadline)
-            self.clock.sleep_until(t, timeout=self.joints.timeout)
-        return self.joints.read_after(t)
 
 
 class HalEnvironment(Environment):
@@ -128,12 +72,13 @@ class HalEnvironment(Environment):
         task: TaskConfig,
         interval: float,
         motion: MotionControl,
-        state: MarkerState | JointState | FixatedState,
+        state: StateReader,
         clock: RobotTime,
         timeouts: HalTimeouts,
+        coupled: Sequence[CoupledLimit] = (),
     ):
         self.task, self.interval, self.motion, self.state, self.clock = task, interval, motion, state, clock
-        self.timeouts = timeouts
+        self.timeouts, self.coupled = timeouts, list(coupled)
         self.joints = list(task.joints)
         self.state_dim, self.motor_dim = task.state_dim, task.motor_dim
         cfg = {j.name: j for j in motion.joints}
@@ -175,8 +120,9 @@ class HalEnvironment(Environment):
         u = np.asarray(u, dtype=float)
         s = self._last if self._last is not None else self.observe()
         q = self.joint_positions()
-        target = q + u  # as asked: the card owns the limits and stops the joint there
-        clipped = past_limits(target, self.low, self.high)
+        step, coupled = within_coupled(q, u, self.joints, self.coupled)
+        target = q + step  # as asked: the card owns each joint's limits and stops the joint there
+        clipped = coupled or past_limits(target, self.low, self.high)
         t0, t_done = self._move(target)
         try:
             u_executed = self.joint_positions() - q
@@ -201,7 +147,8 @@ class HalEnvironment(Environment):
 
 
 class HalRobot:
-    """The learner's use of one robot: its tasks' environments on a `drivers.robot_client.RobotClient`.
+    """The learner's use of one robot: its tasks' environments on a `drivers.robot_client.RobotClient`, and the
+    robot port (`confsm.envs.state.RobotPort`) their state readers read it through.
 
     The client's life cycle is the caller's (`confsm.compose.open_robot`: connect, configure and activate
     the parts `HalRobot.parts(exp)` names, then build the environments); `close()` closes the client.
@@ -230,22 +177,47 @@ class HalRobot:
         """The subscriber of camera `name`, shared by the task threads that read it."""
         return self.client.camera(name)
 
+    # The robot port. Its waits are bounded (wall clock) as a frame's: a state read waits for its frames.
+
+    def images_after(self, cameras: Sequence[str], t: float) -> list[np.ndarray]:
+        """Each camera's newest frame captured after `t`, waited for together (one lockstep step)."""
+        return [f.image for f in frames_after([self.camera(c) for c in cameras], t, self.timeouts.frame)]
+
+    def joints_after(self, part: str, joints: Sequence[str], t: float) -> np.ndarray:
+        motion = self.part(part)
+        # The broadcasts come every 5 ms robot time: wait for one stamped after t.
+        pos, stamps = motion.encoders(joints)
+        wait = 0.005
+        while stamps.min() <= t:
+            self.sleep_until(t + wait)
+            pos, stamps = motion.encoders(joints)
+            wait *= 2
+        return pos
+
+    def sleep_until(self, t: float) -> None:
+        self.clock.sleep_until(t, timeout=self.timeouts.frame)
+
     def _marker(self, exp: ExperimentConfig, task_name: str) -> MarkerState:
         st = exp.tasks[task_name].state
         marker = from_dict(MarkerConfig, st.marker_params, path=f"tasks.{task_name}.state.marker_params")
-        return MarkerState([self.camera(c) for c in st.cameras], marker, self.timeouts.frame)
+        for c in st.cameras:
+            self.camera(c)  # subscribed (and its name checked) as the task is built, not at its first read
+        return MarkerState(self, list(st.cameras), marker)
 
     def environment(self, exp: ExperimentConfig, task_name: str) -> HalEnvironment:
         task = exp.tasks[task_name]
         st = task.state
+        state: StateReader
         if st.kind == "marker":
             state = self._marker(exp, task_name)
         else:
-            state = JointState(self.part(st.part), list(st.joints), self.clock, self.timeouts.frame)
+            state = JointState(self, st.part, list(st.joints))
             if st.fixated_within is not None:
                 marker = self._marker(exp, exp.settlers()[task_name])
-                state = FixatedState(state, marker, Fixation.of(exp, task_name), self.clock)
-        return HalEnvironment(task, exp.interval(task_name), self.part(task.part), state, self.clock, self.timeouts)
+                state = FixatedState(state, marker, Fixation.of(exp, task_name), self)
+        coupled = self.robot.can.parts[task.part].coupled_limits
+        motion = self.part(task.part)
+        return HalEnvironment(task, exp.interval(task_name), motion, state, self.clock, self.timeouts, coupled)
 
     def close(self) -> None:
         self.client.close()

@@ -160,7 +160,7 @@ class InProcessRunner:
         exp_over, robot_over = split_overrides(list(overrides))
         cfg = load_experiment(experiment, exp_over)
         with contextlib.ExitStack() as stack:
-            envs, _ = open_environments(cfg, experiment, robot_over, True, stack)
+            envs = open_environments(cfg, experiment, robot_over, True, stack)
             write_heldouts(cfg, experiment, envs)
 
     @staticmethod
@@ -171,12 +171,12 @@ class InProcessRunner:
 
         cfg = spec.config()
         with contextlib.ExitStack() as stack:
-            envs, threads = open_environments(
-                cfg, spec.experiment, split_overrides(list(spec.overrides))[1], True, stack
-            )
+            envs = open_environments(cfg, spec.experiment, split_overrides(list(spec.overrides))[1], True, stack)
             evaluators = make_evaluators(cfg, load_heldouts(cfg, spec.experiment), envs, spec.out)
             resume = spec.state() == "partial"
-            run_experiment(cfg, envs, spec.out, resume=resume, progress=False, evaluators=evaluators, threads=threads)
+            run_experiment(
+                cfg, envs, spec.out, resume=resume, progress=False, evaluators=evaluators, threads=envs.threads
+            )
 
 
 Runner = CliRunner | InProcessRunner

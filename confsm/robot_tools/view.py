@@ -20,7 +20,7 @@ import sqlite3
 import threading
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import can
 import numpy as np
@@ -206,15 +206,5 @@ class RunView:
 
 
 def confidence_grids(exp: ExperimentConfig) -> dict[str, tuple[int, ...]]:
-    """Each task's confidence grid shape (a global confidence is a 1-cell grid)."""
-    out: dict[str, tuple[int, ...]] = {}
-    for name, task in exp.tasks.items():
-        conf: Any = task.confidence
-        cells = getattr(conf, "cells", None) or getattr(conf, "grid", None)
-        if isinstance(cells, int):
-            out[name] = (cells,) * task.state_dim
-        elif cells:
-            out[name] = tuple(int(c) for c in cells)
-        else:
-            out[name] = (1,)
-    return out
+    """Each task's confidence grid shape (the map is kept whatever `confidence.kind` is)."""
+    return {name: tuple(int(c) for c in task.confidence.grid) for name, task in exp.tasks.items()}

@@ -41,28 +41,36 @@ for learning. Which promise holds depends on the robot side:
 
 from __future__ import annotations
 
-import gc
+import contextlib
 import math
 import time
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
 
-from confsm.config import ExperimentConfig
-from confsm.core.env import Environment, FreeThreads, TaskThreads
+from confsm.config import EpochPlan, ExperimentConfig
+from confsm.core.env import Environment, FreeThreads, TaskThreads, World
 from confsm.core.learner import TaskLearner
 from confsm.core.steps import StepRecord
 from confsm.run.folder import RunFolderError, world_file
 from confsm.run.progress import Progress
-from confsm.run.resume import World, restore
+from confsm.run.resume import restore
 from confsm.run.robot_watch import RobotWatch
 from confsm.run.task_loop import TaskLoop
 from confsm.run.writer import RunFolder
 
 Evaluator = Callable[[TaskLearner, Environment, int], Mapping[str, Any]]
+
+
+@runtime_checkable
+class BindsLearners(Protocol):
+    """An evaluator that is handed the run's learners before the first epoch (`confsm.evaluation.metrics.Evaluator`
+    declares it; a plain function evaluator does not)."""
+
+    def bind(self, learners: Mapping[str, TaskLearner]) -> None: ...
 
 
 def _plain(v: Any) -> Any:
@@ -113,7 +121,7 @@ class _Run:
         self.evaluators = list(evaluators)
         self.learners = make_learners(cfg)
         for ev in self.evaluators:
-            if hasattr(ev, "bind"):
+            if isinstance(ev, BindsLearners):
                 ev.bind(self.learners)
         self.metrics: list[dict] = []
         self.snapshots: dict[str, dict[str, list]] = {
@@ -169,11 +177,11 @@ class _Run:
             raise RunFolderError(f"{world_file(self.out, done_epoch)}: not the world state of its checkpoint (digest)")
         return None
 
-    def evaluate(self, epoch: int) -> dict[str, dict]:
+    def evaluate(self, plan: EpochPlan) -> dict[str, dict]:
         """The evaluators' results for the tasks of this epoch's stage, called with each task's own epoch."""
         out: dict[str, dict] = {}
         for name, learner in self.learners.items():
-            own = self.cfg.task_epoch(name, epoch)
+            own = plan.own.get(name)
             if own is None:
                 continue
             env, res = self.envs[name], {}
@@ -185,7 +193,8 @@ class _Run:
             out[name] = res
         return out
 
-    def record(self, epoch: int, explore_s: float, learn_s: dict[str, float], eval_s: float, evals: dict) -> dict:
+    def record(self, plan: EpochPlan, explore_s: float, learn_s: dict[str, float], eval_s: float, evals: dict) -> dict:
+        epoch = plan.epoch
         prev = self.metrics[-1]["wall_time"] if self.metrics else 0.0
         line = {
             "epoch": epoch,
@@ -196,7 +205,7 @@ class _Run:
             "tasks": {},
         }
         for name, learner in self.learners.items():
-            own = self.cfg.task_epoch(name, epoch)
+            own = plan.own.get(name)
             if own is None:
                 continue  # not this task's stage: nothing of it changed
             m = {"task_epoch": own, **learner.metrics()}
@@ -251,6 +260,7 @@ def run_experiment(
     threads: TaskThreads | None = None,
     robot: RobotWatch | None = None,
     world: World | None = None,
+    while_running: Callable[[], contextlib.AbstractContextManager[object]] = contextlib.nullcontext,
 ) -> list[dict]:
     """Run (or resume) the experiment; returns the per-epoch metrics (as in metrics.jsonl).
 
@@ -263,35 +273,37 @@ def run_experiment(
     them one at a time; default: no coordination). While Phi and Psi train off line, a lockstep world
     stands still by itself (the learner is busy); a real robot simply holds its pose. `robot` watches
     the robot side: each stored step names its instance, and once it is gone the run raises RobotLost.
-    `world` is the robot side's world state (`confsm.run.resume.World`), saved with each checkpoint; a resume
+    `world` is the robot side's world state (`confsm.core.env.World`), saved with each checkpoint; a resume
     whose world was loaded with the last checkpoint's before the environments connected is the same run.
+    `while_running()` is entered once the run is set up and left when it ends: where the process makes its
+    choices for the run (the `confsm` command freezes the collector there, `confsm.cli.frozen_gc`).
     """
     from confsm.run.figures import write_run_figures  # matplotlib only when a run is written
 
     run = _Run(cfg, envs, out_dir, progress, evaluators, threads or FreeThreads(), robot, world)
     torch_threads = torch.get_num_threads()
     torch.set_num_threads(1)  # small matrices: threading costs more than it gives
+    running = contextlib.ExitStack()
     try:
         first, started, again = run.open(resume)
-        # What is alive once the run is set up (modules, torch, the robot's drivers) lives as long as the run:
-        # frozen, the collector's full passes skip it (0.8 s of GC in the 28 s main job, 0.1 s frozen).
-        gc.freeze()
+        running.enter_context(while_running())
         for epoch in range(first, cfg.total_epochs + 1):
             if not (epoch == first and any(started.values())):
                 for learner in run.learners.values():
                     learner.start_epoch()
+            plan = cfg.plan(epoch)
             t0 = time.perf_counter()
-            run.tasks.explore(epoch, started, run.folder.store, again)
+            run.tasks.explore(plan, started, run.folder.store, again)
             started, again = {n: 0 for n in started}, {}
             t1 = time.perf_counter()
             learn_s = {}
-            for name in run.tasks.learning(epoch):
+            for name in plan.learning:
                 t = time.perf_counter()
                 run.learners[name].learn(cfg.iterations)
                 learn_s[name] = time.perf_counter() - t
             t2 = time.perf_counter()
-            evals = run.evaluate(epoch)
-            line = run.record(epoch, t1 - t0, learn_s, time.perf_counter() - t2, evals)
+            evals = run.evaluate(plan)
+            line = run.record(plan, t1 - t0, learn_s, time.perf_counter() - t2, evals)
             run.report(line)
         write_run_figures(run.out)
         return run.metrics
@@ -300,6 +312,6 @@ def run_experiment(
             robot.check()  # what failed after the robot vanished (a wait timing out): the robot is gone
         raise
     finally:
-        gc.unfreeze()
+        running.close()
         torch.set_num_threads(torch_threads)
         run.folder.close()

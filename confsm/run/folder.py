@@ -7,12 +7,15 @@
 - `metrics.jsonl` (`METRICS`): one JSON object per epoch;
 - `confidence.npz` (`CONFIDENCE`): per task, the control and prediction maps at the end of each of its epochs;
 - `eval/` (`EVAL`): the held-out evaluations, `<task>_epoch_NNN.npz` (`eval_file`);
-- `.lock` (`LOCK`): held by the one process writing the run.
+- `.lock` (`LOCK`): held by the one process writing the run;
+- `robot.yaml` (`ROBOT`): beside `config.yaml`, the robot config the run used (every override applied).
 """
 
 from __future__ import annotations
 
 import json
+import sqlite3
+import time
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +27,14 @@ class RunFolderError(ValueError):
     """A run folder's file that cannot be used (damaged, or not of this run): one line naming the file."""
 
 
+class RunFolderInUse(RunFolderError, RuntimeError):
+    """Another process holds the run folder's lock."""
+
+
+class RunFolderTaken(RunFolderError, FileExistsError):
+    """A new run asked for a folder that holds a run already."""
+
+
 STORE = "samples.sqlite"
 CHECKPOINTS = "checkpoints"
 METRICS = "metrics.jsonl"
@@ -31,6 +42,7 @@ CONFIDENCE = "confidence.npz"
 CONFIG = "config.yaml"
 LOCK = ".lock"
 EVAL = "eval"
+ROBOT = "robot.yaml"
 CHECKPOINT_GLOB = "epoch_[0-9][0-9][0-9].pt"
 
 
@@ -43,8 +55,15 @@ def same_run(cfg: dict[str, Any]) -> dict[str, Any]:
 
 
 def read_config(run: str | Path) -> dict[str, Any]:
-    """The run's `config.yaml` as plain values."""
-    return yaml.safe_load((Path(run) / CONFIG).read_text())
+    """The run's `config.yaml` as plain values; a RunFolderError naming it when it is no experiment config."""
+    path = Path(run) / CONFIG
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise RunFolderError(f"{path}: not readable YAML ({' '.join(str(e).split())})") from None
+    if not isinstance(data, dict):
+        raise RunFolderError(f"{path}: not an experiment config (empty, or not a mapping)")
+    return data
 
 
 def read_metrics(run: str | Path, missing_ok: bool = False) -> list[dict[str, Any]]:
@@ -83,3 +102,40 @@ def eval_files(run: str | Path, task: str) -> list[tuple[int, Path]]:
     """(epoch, file) of every held-out evaluation of `task`, in epoch order."""
     files = sorted((Path(run) / EVAL).glob(f"{task}_epoch_[0-9][0-9][0-9].npz"))
     return [(int(f.stem.rsplit("_", 1)[1]), f) for f in files]
+
+
+def default_out(name: str) -> Path:
+    """`runs/<name>-<time>`: a run folder of its own for a run started without `--out`."""
+    return Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def same_config(path: Path, cfg: Any) -> bool:
+    """Whether the run folder's config.yaml (`path`) is `cfg` but for what a resume may change (`epochs`, ...)."""
+    from drivers import config as _config
+
+    return same_run(read_config(path.parent)) == same_run(_config.to_dict(cfg))
+
+
+def stopped_at(out: Path) -> str:
+    """The line of an interrupted run or learner: the last step committed to its store in `out`, else its
+    last checkpoint (read without torch: a signal may come before the learner imported it)."""
+    if not out.exists():
+        return f"confsm: interrupted before the run folder {out} was made; nothing to resume"
+    found = sorted((out / CHECKPOINTS).glob(CHECKPOINT_GLOB))
+    saved = int(found[-1].stem.rsplit("_", 1)[1]) if found else None
+    last = None
+    if (out / STORE).exists():
+        try:
+            db = sqlite3.connect(f"file:{out / STORE}?mode=ro", uri=True, timeout=5)
+            try:
+                last = db.execute("SELECT epoch, step FROM samples ORDER BY id DESC LIMIT 1").fetchone()
+            finally:
+                db.close()
+        except sqlite3.Error:
+            pass  # a store the signal caught being made holds no step
+    resume = f"--resume continues it (run folder {out})"
+    if last is not None and (saved is None or last[0] > saved):
+        return f"confsm: interrupted after epoch {last[0]}, step {last[1] + 1}; {resume}"
+    if saved is not None:
+        return f"confsm: interrupted after epoch {saved}; {resume}"
+    return f"confsm: interrupted before epoch 0 was saved; --resume starts it again (run folder {out})"

@@ -2,7 +2,7 @@
 
 The samples of the checkpoint's epoch and before are added for learning. What happens to those stored
 after it depends on the world:
-- brought back to its state at the checkpoint (a simulator in lockstep: `World`), the interrupted epoch
+- brought back to its state at the checkpoint (a simulator in lockstep: `confsm.core.env.World`), the interrupted epoch
   is run again from its start, each step already stored taken again and checked against the store: the
   resumed run is the same run, step for step;
 - otherwise (a real robot, a free-running world) they are replayed (their confidence updates re-applied
@@ -15,31 +15,17 @@ from __future__ import annotations
 import logging
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 from confsm.core.learner import TaskLearner
+from confsm.core.state_space import command_box
 from confsm.core.steps import StepRecord
 from confsm.run.folder import RunFolderError
 from confsm.run.robot_watch import RobotLost
-from confsm.run.store import SampleStore
+from confsm.run.store import BadSample, SampleStore, check_in_boxes
 from drivers.sim_state import SimStateError, fetch_state, load_state
 
 log = logging.getLogger(__name__)
-
-
-class World(Protocol):
-    """The robot side's whole state at a stop (a simulated world in lockstep: physics, cards, cameras, time).
-
-    Fetched at each checkpoint, while every task thread is idle (a lockstep world stands still then), and
-    loaded into the robot side before a resumed run's environments connect to it."""
-
-    loaded: bytes | None  # the state loaded before the environments connected (None: none was)
-
-    def fetch(self) -> bytes | None:
-        """The state now; None when the robot side cannot give it (a real robot)."""
-
-    def load(self, state: bytes) -> None:
-        """Start the world from `state` when the learner's clock attaches; `loaded` stays None if it cannot."""
 
 
 class SimWorld:
@@ -85,7 +71,12 @@ def restore(
         learner.load_state_dict(saved)
         learner.start_epoch()
         later = []
+        boxes = (learner.cfg.state_low, learner.cfg.state_high), command_box(learner.cfg.motor)
         for rec in store.records(name):
+            try:
+                check_in_boxes(rec, *boxes)
+            except BadSample as e:
+                raise RunFolderError(f"{where}: {e}: not a step this run took; nothing was trained on it") from None
             if rec.epoch <= done_epoch:
                 learner.add_sample(rec)
             else:

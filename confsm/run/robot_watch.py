@@ -2,22 +2,22 @@
 `<robot>/alive/robot` for `confsm robot`) and the instance that token names.
 
 When the token vanishes the robot's time stops, so nothing waiting in robot time would notice for
-tens of seconds: the watch says so at once, in one line, from the liveliness callback, and interrupts
-the learner's main thread (SIGUSR1, whose handler raises `RobotLost`). What follows is the
-experiment's `on_robot_lost`: `exit` (the run stops, `--resume` continues it) or `wait` (the learner
-reconnects when a robot side is back and resumes from its store).
+tens of seconds: the watch says so at once, in one line, from the liveliness callback, and cancels the
+robot client it `cancels` (`drivers.robot_client.RobotClient.cancel`): every wait in the robot's time,
+in any thread, raises `RobotLost` from then on. What follows is the experiment's `on_robot_lost`: `exit`
+(the run stops, `--resume` continues it) or `wait` (the learner reconnects when a robot side is back and
+resumes from its store).
 """
 
 from __future__ import annotations
 
-import signal
 import threading
 from collections.abc import Callable
-from types import FrameType
-from typing import Any
+from typing import Any, Protocol
 
 from confsm.run import progress
 from drivers.liveliness import LivelinessWatcher, alive_key, robots_alive
+from drivers.turns import ErrorFactory
 
 ROBOT_SIDES = ("sim", "robot")  # the daemons that are the robot: the simulator, a real robot's side
 SAY_AFTER = 2.0  # wall s before a learner started without a robot says it is waiting for one
@@ -32,9 +32,15 @@ class RobotLost(RuntimeError):
         self.said = said
 
 
+class Cancellable(Protocol):
+    """What waits in the robot's time: a `drivers.robot_client.RobotClient` or a `drivers.clock.RobotTime`."""
+
+    def cancel(self, reason: str, error: ErrorFactory) -> None: ...
+
+
 class RobotWatch:
     """Watches `robot`'s liveliness on `session`; `find()` waits for the robot side, `check()` raises once it
-    is gone. Made in the main thread, it also interrupts that thread when the robot is lost."""
+    is gone, and so does every wait in robot time of what it `cancels`."""
 
     def __init__(
         self, session: Any, robot: str, then: str = "", say: Callable[[str], None] = progress.say, where: str = ""
@@ -46,12 +52,8 @@ class RobotWatch:
         self.instance: str | None = None
         self.lost = threading.Event()
         self.message = ""
-        self._main: int | None = None
-        self._old_handler: Any = None
-        self._kill_lock = threading.Lock()  # no interrupt once close() gave SIGUSR1 its old handler back
-        if threading.current_thread() is threading.main_thread():
-            self._main = threading.get_ident()
-            self._old_handler = signal.signal(signal.SIGUSR1, self._interrupted)
+        self._lock = threading.Lock()  # `lost` and `_waits`: the liveliness callback runs in Zenoh's thread
+        self._waits: Cancellable | None = None
         self._session = session
         self._watcher = LivelinessWatcher(session, robot, self._on_change)
 
@@ -79,29 +81,39 @@ class RobotWatch:
         self.daemon, self.instance = daemon, self._watcher.instance(daemon)
         return self.instance
 
+    def cancels(self, waits: Cancellable) -> None:
+        """Once the robot is lost (or at once, if it is), `waits` is cancelled: each of its waits in robot
+        time, which would never end, raises RobotLost (said) instead."""
+        with self._lock:
+            self._waits = waits
+            lost = self.lost.is_set()
+        if lost:
+            waits.cancel(self.message, self._error)
+
     def _on_change(self, daemon: str, alive: bool) -> None:
         if alive or daemon != self.daemon or self.lost.is_set():
             return
         self.message = f"confsm: robot {self.robot} lost: {alive_key(self.robot, daemon)} vanished" + (
             f"; {self.then}" if self.then else ""
         )
-        self.lost.set()
+        with self._lock:
+            self.lost.set()
+            waits = self._waits
         self.say(self.message)
-        with self._kill_lock:
-            if self._main is not None:
-                signal.pthread_kill(self._main, signal.SIGUSR1)  # wakes a wait in robot time that would never end
+        if waits is not None:
+            waits.cancel(self.message, self._error)
 
-    def _interrupted(self, signum: int, frame: FrameType | None) -> None:
-        self.check()
+    @staticmethod
+    def _error(message: str) -> RobotLost:
+        """What a wait in the time of a lost robot raises: the watch has said its line."""
+        return RobotLost(message, said=True)
 
     def check(self) -> None:
         """Raise RobotLost if the robot side is gone."""
         if self.lost.is_set():
-            raise RobotLost(self.message, said=True)
+            raise self._error(self.message)
 
     def close(self) -> None:
-        with self._kill_lock:
-            main, self._main = self._main, None
+        with self._lock:
+            self._waits = None  # what ends after this (an embedded robot side stopping) is not a loss
         self._watcher.close()
-        if main is not None:
-            signal.signal(signal.SIGUSR1, self._old_handler)

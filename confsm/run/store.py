@@ -66,7 +66,8 @@ _FLOATS = ("time", "e_u", "e_s", "e_p", "c_control", "c_prediction")
 
 
 class BadSample(ValueError):
-    """A step with a non-finite number (NaN, inf) in a field: refused, never stored."""
+    """A step with a non-finite number (NaN, inf) in a field, or one outside its box: refused, never stored
+    nor trained on."""
 
 
 def _check_finite(rec: StepRecord) -> None:
@@ -80,6 +81,23 @@ def _check_finite(rec: StepRecord) -> None:
             ok = False
         if not ok:
             raise BadSample(f"sample {rec.task}/{rec.epoch}/{rec.step}: field {name} is not finite: {v!r}")
+
+
+def check_in_boxes(rec: StepRecord, state: tuple[np.ndarray, np.ndarray], command: tuple[float, float]) -> None:
+    """BadSample unless `rec` is finite and plausible for its task: states and goal within the state box,
+    commands within the command box, each widened by its own span on either side (what a sensor or an
+    executed move may exceed it by), confidences in [0, 1]. What a resume checks of every row it reads back:
+    a row written by another hand after the last checkpoint never trains."""
+    _check_finite(rec)
+    low, high = (np.asarray(b, float) for b in state)
+    boxes = {n: (2 * low - high, 2 * high - low) for n in ("s", "s_next", "goal")}
+    c_low, c_high = command
+    boxes.update({n: (2 * c_low - c_high, 2 * c_high - c_low) for n in ("u_cmd", "u")})
+    boxes.update({n: (0.0, 1.0) for n in ("c_control", "c_prediction")})
+    for name, (lo, hi) in boxes.items():
+        v = getattr(rec, name)
+        if v is not None and not (np.all(np.asarray(v, float) >= lo) and np.all(np.asarray(v, float) <= hi)):
+            raise BadSample(f"sample {rec.task}/{rec.epoch}/{rec.step}: field {name} is outside its box: {v!r}")
 
 
 def _encode(name: str, v: Any) -> Any:
@@ -223,3 +241,18 @@ def checkpoint_path(folder: str | Path, epoch: int) -> Path:
 def latest_checkpoint(folder: str | Path) -> Path | None:
     found = sorted(Path(folder).glob(CHECKPOINT_GLOB))
     return found[-1] if found else None
+
+
+def comparable_rows(path: str | Path) -> list[tuple]:
+    """The rows of the store at `path` as two runs of the same experiment and seed share them: every column
+    but the row id and the robot instance, time from the run's first step (a simulator's epoch is its own),
+    in task, epoch, step order. What says that a daemon pair, or a resumed run, stored the embedded run."""
+    con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+    try:
+        cols = [r[1] for r in con.execute("PRAGMA table_info(samples)") if r[1] not in ("id", "robot")]
+        rows = con.execute(f"SELECT {', '.join(cols)} FROM samples ORDER BY task, epoch, step").fetchall()
+    finally:
+        con.close()
+    t = cols.index("time")
+    t0 = min((r[t] for r in rows), default=0.0)
+    return [(*r[:t], round(r[t] - t0, 6), *r[t + 1 :]) for r in rows]

@@ -16,7 +16,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from confsm.config import ExperimentConfig
+from confsm.config import EpochPlan, ExperimentConfig
 from confsm.core.env import Environment, TaskThreads
 from confsm.core.learner import TaskLearner
 from confsm.core.steps import StepRecord
@@ -27,7 +27,7 @@ from confsm.run.store import SampleStore, step_differences
 
 
 class TaskLoop:
-    """The tasks' threads of one run: `explore(epoch, started)` runs an epoch's exploration."""
+    """The tasks' threads of one run: `explore(plan, started, store)` runs an epoch's exploration."""
 
     def __init__(
         self,
@@ -41,23 +41,6 @@ class TaskLoop:
         self.cfg, self.learners, self.envs, self.threads = cfg, learners, envs, threads
         self.progress, self.robot = progress, robot
         self.home = {n: env.joint_positions() for n, env in envs.items()}  # the pose the run started from
-
-    def learning(self, epoch: int) -> list[str]:
-        """The tasks that explore and learn in run epoch `epoch` (those of its stage; none at epoch 0)."""
-        return [n for n in self.learners if self.cfg.task_epoch(n, epoch) not in (None, 0)]
-
-    def side_tasks(self, epoch: int) -> dict[str, str]:
-        """{task: "servo" | "babble"}: what the tasks outside this epoch's stage do while it explores."""
-        learning = self.learning(epoch)
-        if not learning:
-            return {}
-        stage, out = self.cfg.stage(learning[0]), {}
-        for name, t in self.cfg.tasks.items():
-            if self.cfg.stage(name) < stage:
-                out[name] = "servo"
-            elif self.cfg.stage(name) > stage and t.waiting == "babble":
-                out[name] = "babble"
-        return out
 
     def homing(self, name: str) -> Callable[[np.ndarray | None], np.ndarray | None]:
         """`seen(s)` for one task's loop: after `home_after_lost` unseen states in a row it moves the
@@ -76,13 +59,14 @@ class TaskLoop:
 
     def explore(
         self,
-        epoch: int,
+        plan: EpochPlan,
         started: Mapping[str, int],
         store: SampleStore,
         again: Mapping[str, Sequence[StepRecord]] | None = None,
     ) -> None:
-        """Run epoch `epoch`'s steps from `started` (per task) on, each stored in `store`; the first steps of
-        a task in `again` are taken again: each must be the stored one there (else a RunFolderError)."""
+        """Run the steps of `plan`'s epoch from `started` (per task) on, each stored in `store`; the first steps
+        of a task in `again` are taken again: each must be the stored one there (else a RunFolderError)."""
+        epoch = plan.epoch
 
         def run(name: str) -> None:
             learner, env, seen = self.learners[name], self.envs[name], self.homing(name)
@@ -122,8 +106,8 @@ class TaskLoop:
             while not done.is_set():
                 s = seen(env.step(learner.servo_command(s) if how == "servo" else learner.explorer.u_space()).s_next)
 
-        names = [n for n in self.learning(epoch) if started[n] < self.cfg.steps(n)]
-        sides = self.side_tasks(epoch) if names else {}
+        names = [n for n in plan.learning if started[n] < self.cfg.steps(n)]
+        sides = plan.sides if names else {}
         if len(names) == 1 and not sides:
             run(names[0])
             return

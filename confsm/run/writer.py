@@ -29,6 +29,9 @@ from confsm.run.folder import (
     RESUMABLE,
     STORE,
     RunFolderError,
+    RunFolderInUse,
+    RunFolderTaken,
+    read_config,
     same_run,
     world_file,
 )
@@ -61,14 +64,14 @@ class RunFolder:
         try:
             fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise RuntimeError(f"{self.out} is in use by another process") from None
+            raise RunFolderInUse(f"{self.out} is in use by another process") from None
         cfg_file = self.out / CONFIG
         ckpt = self.latest_checkpoint() if resume else None
         if not resume and ((self.out / STORE).exists() or self.latest_checkpoint()):
-            raise FileExistsError(f"{self.out} already holds a run: resume it or choose another folder")
+            raise RunFolderTaken(f"{self.out} already holds a run: resume it (--resume) or choose another folder")
         mine = _config.to_dict(cfg)
         if ckpt is not None and cfg_file.exists():
-            saved = yaml.safe_load(cfg_file.read_text())
+            saved = read_config(self.out)
             if same_run(saved) != same_run(mine):
                 raise RunFolderError(f"{cfg_file} differs from this config (only {RESUMABLE} may change on resume)")
         self._config = yaml.safe_dump(mine, sort_keys=False).encode()

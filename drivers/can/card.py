@@ -49,11 +49,12 @@ STATUS_PERIOD = 5.0
 FIRMWARE = (1, 0, 0)  # major, minor, build reported by this emulation
 _EPS = 1e-9
 _INT32 = (-(2**31), 2**31 - 1)
-_INT16 = (-(2**15), 2**15 - 1)
 _POSITION_BIT = p.policy_bit(p.Periodic.POSITION)
 _STATUS_BIT = p.policy_bit(p.Periodic.STATUS)
 _SETTABLE_MODES = frozenset({p.ControlMode.IDLE, p.ControlMode.POSITION, p.ControlMode.VELOCITY})
 _DRIVEN_MODES = frozenset({p.ControlMode.POSITION, p.ControlMode.VELOCITY})
+_STILL_MODES = frozenset({p.ControlMode.IDLE, p.ControlMode.HW_FAULT})
+_EARLY = 1e-7  # s: a still card is due this much before its next broadcast (its own tick decides on time)
 _POSITION, _VELOCITY = p.ControlMode.POSITION, p.ControlMode.VELOCITY  # looked up every ms
 # p.encode_position's payload without its per-frame checks (the ticks are saturated to int32 here).
 _POSITION_PACK = struct.Struct("<" + "".join(c for _, c in p.PERIODIC[p.Periodic.POSITION].fields)).pack
@@ -67,13 +68,14 @@ def _sat(x: float, bounds: tuple[int, int]) -> int:
     return int(_clamp(round(x), *bounds))
 
 
-# What changes while an axis runs (`_Axis.get_state`): a simulator's snapshot brings it back exactly.
+# What changes while an axis runs (`Axis.get_state`): a simulator's snapshot brings it back exactly.
 _AXIS_STATE = ("lo", "hi", "mode", "faults", "ref", "target", "speed", "moving", "t0", "duration")
 _AXIS_STATE += ("coef", "vel", "vel_target", "acc", "last_now", "meas_speed", "sample")
 
 
-class _Axis:
-    """One channel's firmware state, in encoder ticks."""
+class Axis:
+    """One channel's firmware state, in encoder ticks: its minimum-jerk trajectory, limits and mode, driving
+    one `JointBackend` (a `MotorCard` has one or two; `sim_bridge.direct` runs them without a card)."""
 
     def __init__(self, cfg: JointConfig, backend: JointBackend):
         self.cfg, self.backend, self.tpd = cfg, backend, cfg.ticks_per_deg
@@ -134,6 +136,11 @@ class _Axis:
         v = c1 + s * (2 * c2 + s * (3 * c3 + s * (4 * c4 + s * 5 * c5)))
         a = 2 * c2 + s * (6 * c3 + s * (12 * c4 + s * 20 * c5))
         return x, v, a
+
+    @property
+    def ends_at(self) -> float:
+        """The time from which a control step ends the current move (at its target, `moving` False)."""
+        return self.t0 + self.duration - _EPS
 
     def move(self, now: float, target: float, speed: float) -> None:
         """POSITION_MOVE to `target` (ticks) at `speed` (ticks/s): a target beyond the limits the host set
@@ -224,7 +231,8 @@ class _Axis:
 
 
 class MotorCard:
-    """One emulated board (address 1..14) with its joints (one or two channels)."""
+    """One emulated board (address 1..14) with its joints (one or two channels). A rack may skip the control
+    steps that change nothing (`next_step_due`, `status_pending`)."""
 
     def __init__(
         self,
@@ -237,7 +245,7 @@ class MotorCard:
         if address not in p.BOARD_ADDRESSES:
             raise ValueError(f"board address {address} not in 1..14")
         self.address = address
-        self.axes: dict[int, _Axis] = {}
+        self.axes: dict[int, Axis] = {}
         for j in joints:
             if j.board != address:
                 raise ValueError(f"joint {j.name} is on board {j.board}, not {address}")
@@ -245,7 +253,7 @@ class MotorCard:
                 raise ValueError(f"board {address} channel {j.channel} given twice")
             if j.channel not in backends:
                 raise ValueError(f"no backend for joint {j.name} (board {address} channel {j.channel})")
-            self.axes[j.channel] = _Axis(j, backends[j.channel])
+            self.axes[j.channel] = Axis(j, backends[j.channel])
         if not self.axes:
             raise ValueError(f"board {address} has no joints")
         self.info = p.BoardInfo(address, int(board_type), *firmware)
@@ -256,17 +264,18 @@ class MotorCard:
         self.errors: collections.Counter[str] = collections.Counter()  # malformed frames by kind
         self.guards: collections.Counter[str] = collections.Counter()  # speed_capped, overtravel
         self.ignored: collections.Counter[str] = collections.Counter()  # valid commands not accepted now
-        self._status_dirty = True  # the first tick announces the boot state
+        # A STATUS broadcast goes out at the next control step (a change to announce). The first announces boot.
+        self.status_pending = True
         self._next_position: float | None = None
         self._position_id = p.make_id(p.MsgClass.PERIODIC_MC, address, p.Periodic.POSITION)
         self._next_status = 0.0
-        self._handlers: dict[p.Cmd, Callable[[_Axis, p.Polling, float], dict[str, int] | None]] = {
+        self._handlers: dict[p.Cmd, Callable[[Axis, p.Polling, float], dict[str, int] | None]] = {
             p.Cmd.GET_CONTROL_MODE: lambda ax, r, now: {"mode": ax.mode},
             p.Cmd.MOTION_DONE: lambda ax, r, now: {"done": int(ax.done())},
             p.Cmd.SET_CONTROL_MODE: self._set_mode,
             p.Cmd.GET_ENCODER_POSITION: lambda ax, r, now: {
                 "ticks": ax.encoder(),
-                "speed": _sat(ax.meas_speed / 10, _INT16),
+                "speed": p.velocity_field(ax.meas_speed),
             },
             p.Cmd.POSITION_MOVE: self._position_move,
             p.Cmd.VELOCITY_MOVE: self._velocity_move,
@@ -321,9 +330,9 @@ class MotorCard:
         self.errors[kind] += 1
         if self.rx_errors < 255:
             self.rx_errors += 1
-            self._status_dirty = True
+            self.status_pending = True
 
-    def _set_mode(self, ax: _Axis, req: p.Polling, now: float) -> None:
+    def _set_mode(self, ax: Axis, req: p.Polling, now: float) -> None:
         raw = req.values["mode"]
         try:
             mode = p.ControlMode(raw)
@@ -338,51 +347,51 @@ class MotorCard:
             self.ignored["mode_while_faulted"] += 1
             return None
         if mode != ax.mode:  # re-selecting the current mode changes nothing (a move goes on)
-            self._status_dirty = True
+            self.status_pending = True
             ax.enter(mode, now)
         return None
 
-    def _position_move(self, ax: _Axis, req: p.Polling, now: float) -> None:
+    def _position_move(self, ax: Axis, req: p.Polling, now: float) -> None:
         speed = req.values["speed"]
         if speed < 0:
             raise p.ProtocolError("bad_value", f"negative speed {speed}")
         if ax.mode != p.ControlMode.POSITION:
             self.ignored["position_move_not_in_position_mode"] += 1
             return None
-        speed = speed * 10.0 if speed else ax.ref_speed
+        speed = p.speed_ticks(speed) if speed else ax.ref_speed
         if speed > ax.max_speed:
             self.guards["speed_capped"] += 1
             speed = ax.max_speed
         ax.move(now, float(req.values["target"]), speed)
         return None
 
-    def _velocity_move(self, ax: _Axis, req: p.Polling, now: float) -> None:
+    def _velocity_move(self, ax: Axis, req: p.Polling, now: float) -> None:
         if req.values["acc"] < 0:
             raise p.ProtocolError("bad_value", f"negative acceleration {req.values['acc']}")
         if ax.mode != p.ControlMode.VELOCITY:
             self.ignored["velocity_move_not_in_velocity_mode"] += 1
             return None
-        vel = req.values["vel"] * 10.0
+        vel = p.speed_ticks(req.values["vel"])
         if abs(vel) > ax.max_speed:
             self.guards["speed_capped"] += 1
             vel = math.copysign(ax.max_speed, vel)
         ax.vel_target = vel
-        ax.acc = req.values["acc"] * 10.0
+        ax.acc = p.speed_ticks(req.values["acc"])
         return None
 
-    def _stop(self, ax: _Axis, req: p.Polling, now: float) -> None:
+    def _stop(self, ax: Axis, req: p.Polling, now: float) -> None:
         if ax.mode in (p.ControlMode.POSITION, p.ControlMode.VELOCITY):
             ax.hold(now)
         return None
 
-    def _set_limit(self, ax: _Axis, req: p.Polling, now: float) -> None:
+    def _set_limit(self, ax: Axis, req: p.Polling, now: float) -> None:
         if not ax.set_limit(req.cmd, req.values["ticks"], now):
             raise p.ProtocolError("bad_value", f"{req.cmd.name} {req.values['ticks']} crosses the other limit")
         return None
 
-    def _set_policy(self, ax: _Axis, req: p.Polling, now: float) -> None:
+    def _set_policy(self, ax: Axis, req: p.Polling, now: float) -> None:
         self.policy = req.values["mask"]
-        self._status_dirty = True  # announce the state at once if STATUS was just enabled
+        self.status_pending = True  # announce the state at once if STATUS was just enabled
         return None
 
     # ------------------------------------------------------------ control loop
@@ -414,16 +423,31 @@ class MotorCard:
             self._next_position += p.POSITION_PERIOD
             if self._next_position <= now:  # fell behind (a paused clock): restart the grid
                 self._next_position = now + p.POSITION_PERIOD
-        if self.policy & _STATUS_BIT and (self._status_dirty or now >= self._next_status):
+        if self.policy & _STATUS_BIT and (self.status_pending or now >= self._next_status):
             out.append(p.encode_status(self.address, self.status()))
-            self._status_dirty = False
+            self.status_pending = False
             self._next_status = now + STATUS_PERIOD
             if self.can_status:
                 self.can_status = 0  # latched bits clear once reported
-                self._status_dirty = True
+                self.status_pending = True
         return out
 
-    def _overtravel(self, ch: int, ax: _Axis, exact: float) -> None:
+    def next_step_due(self, now: float) -> float:
+        """When this card, just stepped at `now`, next needs a control step: `now` unless every axis is idle,
+        faulted or holding a position and no STATUS is pending; then just before its next POSITION or
+        periodic STATUS broadcast (the steps before it would only rewrite the set points it wrote last). After
+        a frame it handles, or once `status_pending`, a step is due at once whatever this said."""
+        if self.status_pending:
+            return now
+        for ax in self.axes.values():
+            if not (ax.mode in _STILL_MODES or (ax.mode == _POSITION and not ax.moving)):
+                return now
+        due = self._next_position if self._next_position is not None else now
+        if self.policy & _STATUS_BIT:
+            due = min(due, self._next_status)
+        return due - _EARLY
+
+    def _overtravel(self, ch: int, ax: Axis, exact: float) -> None:
         self.guards["overtravel"] += 1
         log.error(
             "board %d channel %d: over-travel, measured %.2f deg outside %.2f..%.2f (+-%.2f): stopped",
@@ -465,7 +489,7 @@ class MotorCard:
             "errors": dict(self.errors),
             "guards": dict(self.guards),
             "ignored": dict(self.ignored),
-            "status_dirty": self._status_dirty,
+            "status_dirty": self.status_pending,
             "next_position": self._next_position,
             "next_status": self._next_status,
         }
@@ -482,14 +506,14 @@ class MotorCard:
         self.errors = collections.Counter(state["errors"])
         self.guards = collections.Counter(state["guards"])
         self.ignored = collections.Counter(state["ignored"])
-        self._status_dirty = state["status_dirty"]
+        self.status_pending = state["status_dirty"]
         self._next_position, self._next_status = state["next_position"], state["next_status"]
 
     def note_tx_error(self) -> None:
         """A frame this board emitted could not be sent (the rack calls this)."""
         self.tx_errors = min(255, self.tx_errors + 1)
         self.can_status |= p.CanStatus.TX_OVERFLOW
-        self._status_dirty = True
+        self.status_pending = True
 
     def inject_fault(self, channel: int, bits: int) -> None:
         """Raise hardware fault `bits` (protocol.Fault) on one axis: it stops and enters hw-fault mode."""
@@ -500,12 +524,12 @@ class MotorCard:
             raise ValueError(f"fault bits {bits:#x} (protocol.Fault)")
         self._fault(self.axes[channel], bits)
 
-    def _fault(self, ax: _Axis, bits: int) -> None:
+    def _fault(self, ax: Axis, bits: int) -> None:
         ax.faults |= bits
         ax.moving = False
         ax.vel = ax.vel_target = 0.0
         ax.mode = p.ControlMode.HW_FAULT
-        self._status_dirty = True
+        self.status_pending = True
 
     def position(self, channel: int) -> float:
         """The joint's measured angle, degrees (for tests and tools)."""

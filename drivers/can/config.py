@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import inspect
 from dataclasses import dataclass, field
 from typing import Any
@@ -20,13 +21,14 @@ def bus_keys(interface: str) -> frozenset[str] | None:
     when its class does not import here (a missing driver: `make_bus` says so when it opens the bus).
     An interface python-can does not know raises ValueError."""
     import can
-    from can.interface import _get_class_for_interface  # python-can's own lookup: built-ins and entry points
+    from can.interfaces import BACKENDS  # python-can's table: built-ins and `can.interface` entry points
 
     if interface not in can.VALID_INTERFACES:
         raise ValueError(f"one of python-can's interfaces {sorted(can.VALID_INTERFACES)}")
+    module, name = BACKENDS[interface]
     try:
-        cls = _get_class_for_interface(interface)
-    except (ImportError, can.CanInterfaceNotImplementedError):
+        cls = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError, can.CanInterfaceNotImplementedError):
         return None
     params = inspect.signature(cls.__init__).parameters.values()
     named = {p.name for p in params if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)} - {"self"}
@@ -67,10 +69,28 @@ class JointConfig:
 
 
 @dataclass
+class CoupledLimit:
+    """A limit on a weighted sum of a part's joints (degrees), which no card's own box knows: iCub's eyes are
+    commanded as version and vergence, and each eye's pan (version +- vergence / 2) stops at +-50 deg."""
+
+    weights: dict[str, float]  # joint name -> weight
+    min: float
+    max: float
+
+    def validate(self) -> None:
+        if not self.weights or not self.min < self.max:
+            raise ValueError("weights of one joint or more, and min < max")
+
+    def value(self, q: dict[str, float]) -> float:
+        return sum(w * q[n] for n, w in self.weights.items())
+
+
+@dataclass
 class PartConfig:
     """A group of joints addressed together (e.g. `right_arm`, `head`), like a YARP part."""
 
     joints: list[JointConfig]
+    coupled_limits: list[CoupledLimit] = field(default_factory=list)
 
     def validate(self) -> None:
         seen = set()
@@ -78,6 +98,10 @@ class PartConfig:
             if (j.board, j.channel) in seen:
                 raise ValueError(f"one joint per board/channel, {j.name} repeats ({j.board}, {j.channel})")
             seen.add((j.board, j.channel))
+        names = {j.name for j in self.joints}
+        for i, lim in enumerate(self.coupled_limits):
+            if not set(lim.weights) <= names:
+                raise ValueError(f"coupled_limits[{i}]: joints of this part {sorted(names)}, not {sorted(lim.weights)}")
 
 
 @dataclass

@@ -118,9 +118,9 @@ def _delay_range(value: Any) -> tuple[float, float]:
 class _Faults:
     """The seeded fault decisions of one direction."""
 
-    def __init__(self, bus: FaultBus, direction: str, seed: int):
+    def __init__(self, bus: FaultBus, direction: str, counts: FaultCounts, seed: int):
         self.bus = bus
-        self.counts: FaultCounts = getattr(bus.stats, direction)
+        self.counts = counts
         # One stream per fault: string seeds hash the same in every process (sha512, not hash()).
         self.rng = {f: random.Random(f"{seed}/{direction}/{f}") for f in FAULTS}
 
@@ -239,7 +239,8 @@ class FaultBus(can.BusABC):
         self.channel = channel
         self._can_protocol = self.wrapped.protocol
         self.stats = FaultStats()
-        self._faults = {d: _Faults(self, d, seed) for d in DIRECTIONS if apply_to in ("both", d)}
+        counts = {"send": self.stats.send, "recv": self.stats.recv}
+        self._faults = {d: _Faults(self, d, counts[d], seed) for d in DIRECTIONS if apply_to in ("both", d)}
         rates = ", ".join(f"{n}={getattr(self, n):g}" for n in ("drop", "delay", "duplicate", "corrupt", "truncate"))
         self.channel_info = f"faulty {self.wrapped.channel_info} ({rates}, apply_to={apply_to}, seed={seed})"
         self._order = itertools.count()

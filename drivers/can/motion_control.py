@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import logging
 import math
-import struct
 import threading
 import time
 import warnings
@@ -62,13 +61,8 @@ SPEED_WINDOW = 0.05  # clock s that encoder_speeds() averages over: reception st
 RATE_WINDOW = 0.5  # robot s over which a board's POSITION broadcasts are counted (address conflicts)
 ADDRESS_CONFLICT_RATE = 1.6  # broadcasts above this many times the board's rate: two senders, one address
 MAX_UNCOUNTED = 64  # frames from the boards the host processed before its clocks hear of them, at most
-# The receive path's constants, looked up once: ~400 POSITION broadcasts arrive per robot second.
-_PERIODIC_MC, _POLLING_MC, _BOOTLOADER = p.MsgClass.PERIODIC_MC, p.MsgClass.POLLING_MC, p.MsgClass.BOOTLOADER
-_POSITION, _STATUS = p.Periodic.POSITION, p.Periodic.STATUS
-_POSITION_LEN = p.PERIODIC[p.Periodic.POSITION].length
-_POSITION_UNPACK = struct.Struct("<" + "".join(c for _, c in p.PERIODIC[p.Periodic.POSITION].fields)).unpack_from
-# A standard ID is a POSITION broadcast when all but its source bits are these (an ID above p.MAX_ID never is).
-_POSITION_ID, _SOURCE_BITS = (int(_PERIODIC_MC) << 8) | int(_POSITION), 0xF0
+# Held while a bus's one listener is found or made, and while the last part leaving it stops its notifier.
+_attach_lock = threading.Lock()
 
 
 class MotionControlError(RuntimeError):
@@ -140,15 +134,12 @@ def _at(values: list[float], idx: list[int]) -> np.ndarray:
 
 class _BusListener(can.Listener):
     """The one `can.Notifier` of a bus and its listener, shared by every MotionControl on the bus: each frame
-    goes to all.
+    goes to all. `attach` finds it through python-can's own registry (`can.Notifier.find_instances`).
 
     Several parts of one robot share one bus node (one per process, as on a real CAN segment); two
     receivers calling `recv` on one bus would each get only some of the frames. Once every part has taken
     a frame from a board, the clocks of the parts count it (the lockstep barrier).
     """
-
-    _lock = threading.Lock()
-    _by_bus: dict[int, _BusListener] = {}
 
     def __init__(self, bus: can.BusABC):
         self.bus = bus
@@ -165,14 +156,20 @@ class _BusListener(can.Listener):
         self.notifier = can.Notifier(bus, [], timeout=0.05)
         self.notifier.add_listener(self)  # once `notifier` is set: on_error uses it
 
-    @classmethod
-    def attach(
-        cls, bus: can.BusABC, listener: Callable[[Sequence[can.Message]], None], clock: RobotTime
-    ) -> _BusListener:
-        with cls._lock:
-            shared = cls._by_bus.get(id(bus))
-            if shared is None or shared.notifier.stopped:  # none yet, or its bus failed
-                shared = cls._by_bus[id(bus)] = _BusListener(bus)
+    @staticmethod
+    def attach(bus: can.BusABC, listener: Callable[[Sequence[can.Message]], None], clock: RobotTime) -> _BusListener:
+        with _attach_lock:
+            # A stopped notifier (its bus failed) has left python-can's registry or is leaving it: a new one.
+            found = (
+                x
+                for notifier in can.Notifier.find_instances(bus)
+                if not notifier.stopped
+                for x in notifier.listeners
+                if isinstance(x, _BusListener)
+            )
+            shared = next(found, None)
+            if shared is None:
+                shared = _BusListener(bus)
             shared.listeners = [*shared.listeners, listener]  # copy on write: the notifier iterates unlocked
             if all(c is not clock for c in shared.clocks):
                 clock.track(can=True)
@@ -180,13 +177,10 @@ class _BusListener(can.Listener):
             return shared
 
     def detach(self, listener: Callable[[Sequence[can.Message]], None]) -> None:
-        with self._lock:
+        with _attach_lock:  # stopped before another part can find it: python-can allows one notifier per bus
             self.listeners = [x for x in self.listeners if x != listener]
-            if self.listeners:
-                return
-            if self._by_bus.get(id(self.bus)) is self:
-                del self._by_bus[id(self.bus)]
-        self.notifier.stop(5.0)
+            if not self.listeners:
+                self.notifier.stop(5.0)
 
     def on_message_received(self, msg: can.Message) -> None:
         chunk = [msg]
@@ -201,12 +195,7 @@ class _BusListener(can.Listener):
             except Exception:  # one part's bug must not deafen the others
                 log.exception("CAN listener failed on %d frame(s) from %s", len(chunk), chunk[0])
         uncounted = self._uncounted
-        for m in chunk:
-            aid = m.arbitration_id
-            if (  # p.from_board(m), inlined: every received frame passes here
-                not (m.is_extended_id or m.is_error_frame) and 0 <= aid <= p.MAX_ID and (aid >> 4) & 0xF != p.HOST
-            ):
-                uncounted.append(m.timestamp)
+        uncounted += p.board_stamps(chunk)
         if uncounted and (self._rx_empty is None or len(uncounted) >= MAX_UNCOUNTED or self._rx_empty()):
             self._uncounted = []
             for clock in self.clocks:
@@ -326,55 +315,39 @@ class MotionControl:
         """Received frames, in order: runs of well-formed POSITION broadcasts (nearly every frame) under one
         lock, any other frame on its own."""
         i, n = 0, len(frames)
+        boards = self._board_set
         while i < n:
-            with self._mutex:
-                i = self._positions(frames, i)
+            run, i = p.decode_positions(frames, i)
+            if run:
+                with self._mutex:
+                    for stamp, board, ticks0, ticks1 in run:
+                        if board in boards:
+                            self._position(stamp, board, ticks0, ticks1)
             if i < n:
                 self._on_message(frames[i])
                 i += 1
 
-    def _positions(self, frames: Sequence[can.Message], i: int) -> int:
-        """Take the well-formed POSITION broadcasts from `frames[i]` on (what p.decode_position returns for
-        them, without its checks), the lock held; returns the index of the first other frame."""
-        boards = self._board_set
-        for k in range(i, len(frames)):
-            m = frames[k]
-            aid, data = m.arbitration_id, m.data
-            if (
-                aid & ~_SOURCE_BITS != _POSITION_ID
-                or m.is_extended_id
-                or m.is_error_frame
-                or m.is_remote_frame
-                or len(data) != _POSITION_LEN
-            ):
-                return k
-            board = (aid >> 4) & 0xF
-            if board in boards:
-                self._position(m.timestamp, board, *_POSITION_UNPACK(data, 0))
-        return len(frames)
-
     def _on_message(self, msg: can.Message) -> None:
-        """Any frame but a well-formed POSITION broadcast (`_positions` takes those)."""
-        aid = msg.arbitration_id
-        if msg.is_extended_id or msg.is_error_frame or not 0 <= aid <= p.MAX_ID:  # not p.standard(msg)
+        """Any frame but a well-formed POSITION broadcast (`p.decode_positions` takes those)."""
+        if not p.standard(msg):
             return
-        cls, low = aid >> 8, aid & 0xF
+        cls, _, low = p.parse_id(msg.arbitration_id)
         try:
-            if cls == _PERIODIC_MC:
-                if low == _POSITION:
+            if cls == p.MsgClass.PERIODIC_MC:
+                if low == p.Periodic.POSITION:
                     stamp, (board, ticks0, ticks1) = msg.timestamp, p.decode_position(msg)  # raises what is wrong
                     with self._mutex:
                         if board in self._board_set:
                             self._position(stamp, board, ticks0, ticks1)
-                elif low == _STATUS:
+                elif low == p.Periodic.STATUS:
                     self._on_status(*p.decode_status(msg))
                 return
-            if cls == _POLLING_MC and low == p.HOST:
+            if cls == p.MsgClass.POLLING_MC and low == p.HOST:
                 rep = p.decode_reply(msg)
                 key = (rep.src, rep.head)
                 with self._cond:
                     self._replies[key] = (self._replies.get(key, (0, None))[0] + 1, rep)
-            elif cls == _BOOTLOADER and low == p.HOST:
+            elif cls == p.MsgClass.BOOTLOADER and low == p.HOST:
                 info = p.decode_discovery_reply(msg)
                 with self._cond:
                     self._found[info.address] = info
@@ -490,7 +463,7 @@ class MotionControl:
             for n in pending:
                 self._send(idx[n], cmd)
             left = deadline - time.monotonic()
-            if attempt == 0 and getattr(self.clock, "lockstep", False):
+            if attempt == 0 and self.clock.lockstep:
                 # A lockstep world answers at the current robot time and would run on to any `until`:
                 # wait for the answer there (a share of reply_timeout), then back off in robot time.
                 if left > 0:
@@ -651,7 +624,7 @@ class MotionControl:
     def _send_moves(self, idx: list[int]) -> None:
         for i in idx:
             j = self.joints[i]
-            speed = min(max(1, round(abs(self.ref_speeds[i] * j.ticks_per_deg) / 10)), 2**15 - 1)
+            speed = p.speed_field(self.ref_speeds[i] * j.ticks_per_deg)
             self._send(i, p.Cmd.POSITION_MOVE, target=round(self._sent[i] * j.ticks_per_deg), speed=speed)
 
     def velocity_move(self, speeds: Sequence[float], joints: Joints = None, acc: float = 0.0) -> None:
@@ -664,8 +637,7 @@ class MotionControl:
         self._targets[idx] = np.nan  # nothing to confirm in velocity mode
         for i, v in zip(idx, speeds, strict=True):
             tpd = self.joints[i].ticks_per_deg
-            vel = int(np.clip(round(v * tpd / 10), -(2**15), 2**15 - 1))
-            self._send(i, p.Cmd.VELOCITY_MOVE, vel=vel, acc=min(round(acc * abs(tpd) / 10), 2**15 - 1))
+            self._send(i, p.Cmd.VELOCITY_MOVE, vel=p.velocity_field(v * tpd), acc=p.velocity_field(acc * abs(tpd)))
 
     def relative_move(self, deltas: Sequence[float], joints: Joints = None) -> np.ndarray:
         """Move by `deltas` (deg) from the current encoder positions; returns the targets sent."""

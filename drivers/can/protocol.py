@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
 
@@ -200,8 +201,8 @@ class CommandLayout:
 
 _NONE = Layout(())
 
-# Speeds are ticks/s / 10 (POSITION_MOVE speed, GET_ENCODER_POSITION speed, VELOCITY_MOVE vel);
-# VELOCITY_MOVE acc is ticks/s^2 / 10 (0: step to the new velocity).
+# Speeds are ticks/s / SPEED_UNIT (POSITION_MOVE speed, GET_ENCODER_POSITION speed, VELOCITY_MOVE vel);
+# VELOCITY_MOVE acc is ticks/s^2 / SPEED_UNIT (0: step to the new velocity). See `speed_field`.
 # GET_ERROR_STATUS replies for the addressed axis; GET_FIRMWARE_VERSION mirrors discovery plus
 # the protocol version. These two reply layouts are this emulation's choice.
 COMMANDS: dict[Cmd, CommandLayout] = {
@@ -242,6 +243,28 @@ COMMANDS: dict[Cmd, CommandLayout] = {
         ),
     ),
 }
+
+SPEED_UNIT = 10.0  # ticks/s per count of a speed field (ticks/s^2 per count of VELOCITY_MOVE acc)
+_FIELD16 = (-(2**15), 2**15 - 1)
+
+
+def speed_ticks(field: int) -> float:
+    """Ticks/s of a speed field's value (ticks/s^2 for VELOCITY_MOVE acc)."""
+    return field * SPEED_UNIT
+
+
+def speed_field(ticks_per_s: float) -> int:
+    """The POSITION_MOVE speed field of a move at `ticks_per_s` (its magnitude): at least 1 (0 asks for the
+    board's reference speed), at most the 16-bit field's maximum."""
+    return min(max(1, round(abs(ticks_per_s) / SPEED_UNIT)), _FIELD16[1])
+
+
+def velocity_field(ticks_per_s: float) -> int:
+    """A signed 16-bit speed field of `ticks_per_s`, saturated: VELOCITY_MOVE vel and acc (ticks/s^2),
+    the GET_ENCODER_POSITION reply's measured speed."""
+    f = round(ticks_per_s / SPEED_UNIT)
+    return _FIELD16[0] if f < _FIELD16[0] else _FIELD16[1] if f > _FIELD16[1] else f
+
 
 STATUS_FIELDS = (
     "faults0",  # axis-0 fault bits
@@ -292,9 +315,17 @@ def destination(msg: can.Message) -> int | None:
     return dst if cls in POLLING_CLASSES else None
 
 
-def from_board(msg: can.Message) -> bool:
-    """Whether a standard frame was sent by a board (any source but the host)."""
-    return standard(msg) and parse_id(msg.arbitration_id)[1] != HOST
+def board_stamps(frames: Iterable[can.Message]) -> list[float]:
+    """The timestamps of the standard frames among `frames` that a board sent (any source but the host), in
+    bulk: a host counts every frame it takes from the boards."""
+    # standard(m) and parse_id(m.arbitration_id)[1] != HOST, inlined: ~400 frames per robot second pass here
+    return [
+        m.timestamp
+        for m in frames
+        if not (m.is_extended_id or m.is_error_frame)
+        and 0 <= (aid := m.arbitration_id) <= MAX_ID
+        and (aid >> 4) & 0xF != HOST
+    ]
 
 
 def _message(cls: int, src: int, dst: int, data: bytes) -> can.Message:
@@ -432,6 +463,33 @@ def decode_position(msg: can.Message) -> tuple[int, int, int]:
     """(board, joint-0 ticks, joint-1 ticks) of a POSITION broadcast."""
     src, v = _decode_periodic(msg, Periodic.POSITION)
     return src, v["ticks0"], v["ticks1"]
+
+
+# A standard ID is a POSITION broadcast's when all but its source bits are these (an ID above MAX_ID never is).
+_POSITION_ID, _SOURCE_BITS = (MsgClass.PERIODIC_MC << 8) | Periodic.POSITION, 0xF0
+_POSITION_LENGTH = PERIODIC[Periodic.POSITION].length
+_POSITION_UNPACK = PERIODIC[Periodic.POSITION]._struct.unpack_from
+
+
+def decode_positions(frames: Sequence[can.Message], start: int = 0) -> tuple[list[tuple[float, int, int, int]], int]:
+    """The well-formed POSITION broadcasts from `frames[start]` on, in bulk: [(timestamp, board, joint-0 ticks,
+    joint-1 ticks)] (what `decode_position` says of each) and the index of the first other frame, len(frames)
+    if none. A host takes ~200 broadcasts per board and robot second: this is `decode_position` without its
+    per-frame checks and calls."""
+    out = []
+    for k in range(start, len(frames)):
+        m = frames[k]
+        aid, data = m.arbitration_id, m.data
+        if (
+            aid & ~_SOURCE_BITS != _POSITION_ID
+            or m.is_extended_id
+            or m.is_error_frame
+            or m.is_remote_frame
+            or len(data) != _POSITION_LENGTH
+        ):
+            return out, k
+        out.append((m.timestamp, (aid >> 4) & 0xF, *_POSITION_UNPACK(data, 0)))
+    return out, len(frames)
 
 
 def decode_status(msg: can.Message) -> tuple[int, Status]:

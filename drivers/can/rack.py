@@ -2,7 +2,8 @@
 
 `CardRack` routes received frames to the cards (`drivers.can.card.MotorCard`), ticks their 1 ms control
 loop (in robot time from a simulator's world loop, or in wall time on its own thread) and sends what they
-emit, stamped with robot time: each tick's frames in one `send_many` call where the bus has it (Zenoh).
+emit, stamped with robot time: each tick's frames in one `send_many` call where the bus declares it
+(`drivers.can.bus.BurstSender`: the `local` and `zenoh` interfaces).
 """
 
 from __future__ import annotations
@@ -17,32 +18,10 @@ from collections.abc import Callable, Iterable
 import can
 
 from drivers.can import protocol as p
-from drivers.can.bus import handing_sender, rx_empty
+from drivers.can.bus import BurstSender, rx_empty
 from drivers.can.card import CONTROL_PERIOD, MotorCard
 
 log = logging.getLogger(__name__)
-
-_STATUS_BIT = p.policy_bit(p.Periodic.STATUS)
-_STILL_MODES = frozenset({p.ControlMode.IDLE, p.ControlMode.HW_FAULT})
-_EARLY = 1e-7  # s: a card is ticked this much before its next broadcast is due (it decides itself)
-
-
-def quiet_until(card: MotorCard, now: float) -> float:
-    """The robot time before which a control step of `card` (just ticked at `now`) changes nothing but
-    rewrites the set points it wrote last: every axis idle, faulted or holding a position, no STATUS
-    pending; then the next POSITION or periodic STATUS broadcast. `now` if a step may change something."""
-    try:
-        if card._status_dirty:
-            return now
-        for ax in card.axes.values():
-            if not (ax.mode in _STILL_MODES or (ax.mode == p.ControlMode.POSITION and not ax.moving)):
-                return now
-        due = card._next_position if card._next_position is not None else now
-        if card.policy & _STATUS_BIT:
-            due = min(due, card._next_status)
-        return due - _EARLY
-    except AttributeError:  # a card that does not look like this firmware: step it every tick
-        return now
 
 
 class CardRack:
@@ -63,17 +42,15 @@ class CardRack:
         self.cards = list(cards)
         self.epoch = epoch
         # skip_still: backends whose set point write is idempotent (a simulator's actuator) let a card that
-        # holds still skip the control steps between its broadcasts (`quiet_until`): the same frames and set
+        # holds still skip the control steps between its broadcasts (`next_step_due`): the same frames and set
         # points as stepping it every ms. Backends that move on every write (FollowerJoint) must not.
         self.skip_still = skip_still
         self._quiet = [-math.inf] * len(self.cards)  # per card: robot time of its next needed step
         self._touched: set[int] = set()  # cards that handled a frame since their last step
         self._index = {id(c): i for i, c in enumerate(self.cards)}
         self._rx_empty = rx_empty(bus)
-        # One call per tick (or lockstep burst): the bus's own send_many (Zenoh), the virtual bus's hand-over.
-        self._send_many: Callable[[list[can.Message]], None] | None = getattr(bus, "send_many", None) or (
-            handing_sender(bus)
-        )
+        # One call per tick (or lockstep burst) where the bus declares it.
+        self._send_many = bus.send_many if isinstance(bus, BurstSender) else None
         self.frames_received = 0
         self.frames_sent = 0
         self._held: list[tuple[MotorCard, can.Message]] | None = None  # `hold`: frames kept until `flush`
@@ -103,12 +80,12 @@ class CardRack:
         else:
             quiet, touched = self._quiet, self._touched
             for i, card in enumerate(self.cards):
-                if now < quiet[i] and i not in touched and not getattr(card, "_status_dirty", True):
+                if now < quiet[i] and i not in touched and not card.status_pending:
                     continue
                 sent = card.tick(now)
                 if sent:  # most steps send nothing
                     out.extend((card, m) for m in sent)
-                quiet[i] = quiet_until(card, now)
+                quiet[i] = card.next_step_due(now)
             touched.clear()
         if out:
             self._send(out, now)

@@ -430,7 +430,8 @@ class ZenohBus(can.BusABC):
         """Publish frames in order as few samples (one per `MAX_BATCH` frames).
 
         What a sender with a burst in hand (a card rack's tick) calls instead of a loop of
-        `send`: receivers get the same frames, at a fraction of the cost per frame.
+        `send`: receivers get the same frames, at a fraction of the cost per frame
+        (`drivers.can.bus.BurstSender`).
         """
         if self._is_shutdown:
             raise can.CanOperationError("zenoh: send on a bus that is shut down")

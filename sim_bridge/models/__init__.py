@@ -30,7 +30,7 @@ if TYPE_CHECKING:
     import mujoco
 
     from drivers.robot import RobotConfig
-    from sim_bridge.world import CameraMount, SimConfig
+    from sim_bridge.sim_config import CameraMount, SimConfig
 
 HIDDEN_FROM_EYES = 3  # geom group
 MARKER = "marker"  # geom name
@@ -78,7 +78,7 @@ def model_options(cls: type[T], robot_cfg: RobotConfig, options: dict[str, Any])
 def camera_mount(robot_cfg: RobotConfig, sim: SimConfig, camera: str, default: str | None) -> CameraMount:
     """Where `sim.cameras` mounts `camera` (its `mount` filled in with the model's `default`); a camera
     with no entry and no default is a ConfigError naming `sim.cameras.<camera>`."""
-    from sim_bridge.world import CameraMount
+    from sim_bridge.sim_config import CameraMount
 
     mount = sim.cameras.get(camera, CameraMount())
     if mount.mount is None:

@@ -46,7 +46,7 @@ from sim_bridge.models import HIDDEN_FROM_EYES, MARKER, camera_mount, check_moun
 
 if TYPE_CHECKING:
     from drivers.robot import RobotConfig
-    from sim_bridge.world import SimConfig
+    from sim_bridge.sim_config import SimConfig
 
 DEFAULT_MOUNTS = {"left": "l_eye", "right": "r_eye"}  # camera name -> eye, where sim.cameras says nothing
 MOUNTS = ["l_eye", "r_eye"]

@@ -31,7 +31,7 @@ from sim_bridge.models import HIDDEN_FROM_EYES, MARKER, camera_mount, check_moun
 
 if TYPE_CHECKING:
     from drivers.robot import RobotConfig
-    from sim_bridge.world import SimConfig
+    from sim_bridge.sim_config import SimConfig
 
 UPPER_ARM, FOREARM, HAND = 0.152, 0.137, 0.0625
 SHOULDER = np.array([0.0, -0.13, 0.25])  # right shoulder, waist frame

@@ -37,7 +37,7 @@ from sim_bridge.models import (
 
 if TYPE_CHECKING:
     from drivers.robot import RobotConfig
-    from sim_bridge.world import SimConfig
+    from sim_bridge.sim_config import SimConfig
 
 PAN_AXIS = np.array([0.0, 0.0, 0.30])  # top of the stand, where the pan and tilt axes meet
 LENS = np.array([0.05, 0.0, 0.03])  # camera, head frame: ahead of and above the tilt axis
