@@ -365,11 +365,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         why = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
         progress.say(f"confsm replay: {args.file}: not a readable MCAP file ({why})")
         return 2
-    if stop.signum:
-        progress.say(f"confsm replay: interrupted; sent {_counts(sent)}")
-        return 128 + stop.signum
-    print(f"confsm replay: sent {_counts(sent)}", flush=True)
-    return 0
+    return _ended("confsm replay: sent", sent, stop.signum)
 
 
 def cmd_view(args: argparse.Namespace) -> int:
@@ -385,10 +381,16 @@ def cmd_view(args: argparse.Namespace) -> int:
             progress.say(f"confsm view: {robot.name} ({until})")
             stop.wait(args.duration)
         close_stream(rec)
-    if stop.signum:
-        progress.say(f"confsm view: interrupted; logged {_counts(view.counts)}")
-        return 128 + stop.signum
-    print(f"confsm view: logged {_counts(view.counts)}", flush=True)
+    return _ended("confsm view: logged", view.counts, stop.signum)
+
+
+def _ended(what: str, counts: dict[str, int], signum: int | None) -> int:
+    """The last line of a robot tool that ran until its end or a signal (`signum`), and its exit status."""
+    done, _, verb = what.partition(": ")
+    if signum:
+        progress.say(f"{done}: interrupted; {verb} {_counts(counts)}")
+        return 128 + signum
+    print(f"{what} {_counts(counts)}", flush=True)
     return 0
 
 

@@ -15,7 +15,7 @@ import types
 import typing
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal, TypeVar, Union
+from typing import Any, Literal, Protocol, TypeVar, Union, runtime_checkable
 
 import yaml
 
@@ -116,6 +116,13 @@ def _convert(value: Any, tp: Any, path: str, source: str) -> Any:
     return value
 
 
+@runtime_checkable
+class Validated(Protocol):
+    """A config dataclass with checks across its fields: `validate()` raises ValueError naming what is wrong."""
+
+    def validate(self) -> None: ...
+
+
 def from_dict(cls: type[T], data: Mapping[str, Any], *, source: str = "", path: str = "") -> T:
     """Build dataclass `cls` from `data`; unknown keys and missing required fields are errors."""
     hints = typing.get_type_hints(cls)
@@ -132,10 +139,9 @@ def from_dict(cls: type[T], data: Mapping[str, Any], *, source: str = "", path: 
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ConfigError(source, sub, f"a value ({_type_name(hints[name])})", "<missing>")
     obj = cls(**kwargs)
-    check = getattr(obj, "validate", None)
-    if callable(check):
+    if isinstance(obj, Validated):
         try:
-            check()
+            obj.validate()
         except ValueError as e:
             if isinstance(e, ConfigError):
                 if e.source:

@@ -10,6 +10,8 @@ A bus may declare fast paths for bursts (`BurstReceiver`, `BurstSender`: this pr
 
 from __future__ import annotations
 
+import collections
+import contextlib
 from collections.abc import Callable, Iterable
 from typing import Any, Protocol, runtime_checkable
 
@@ -89,6 +91,26 @@ class BurstSender(Protocol):
     delivers, for a fraction of the cost. The sender hands the messages over: it does not touch them again."""
 
     def send_many(self, msgs: Iterable[can.Message]) -> None: ...
+
+
+class DequeReceiver:
+    """The `BurstReceiver` fast paths of a bus (ours: `local`, `zenoh`) whose frames wait in a deque `_rx`
+    that its receive callback appends to and its single receiver pops from (both atomic)."""
+
+    _rx: collections.deque[can.Message]
+
+    def rx_empty(self) -> bool:
+        """Whether no frame waits."""
+        return not self._rx
+
+    def take_waiting(self, n: int) -> list[can.Message]:
+        """Up to `n` of the frames waiting, without blocking: what `n` calls of `recv(0)` give a single
+        receiver with no filters set."""
+        rx, out = self._rx, []
+        with contextlib.suppress(IndexError):
+            for _ in range(min(n, len(rx))):
+                out.append(rx.popleft())
+        return out
 
 
 def rx_empty(bus: can.BusABC) -> Callable[[], bool] | None:

@@ -22,6 +22,8 @@ from typing import Any
 
 import can
 
+from drivers.can.bus import DequeReceiver
+
 
 class _Channel:
     """The buses open on one channel name, in the order they opened (a tuple replaced on each change, so a
@@ -42,7 +44,7 @@ def _copied(msg: can.Message) -> can.Message:
     return m
 
 
-class LocalBus(can.BusABC):
+class LocalBus(DequeReceiver, can.BusABC):
     """A CAN bus shared by every `LocalBus` of the same channel name in this process.
 
     :param channel: bus name (any hashable value, as for `virtual`).
@@ -91,19 +93,6 @@ class LocalBus(can.BusABC):
         with contextlib.suppress(IndexError):
             return rx.popleft(), False
         return None, False
-
-    def rx_empty(self) -> bool:
-        """Whether no frame waits (`drivers.can.bus.BurstReceiver`)."""
-        return not self._rx
-
-    def take_waiting(self, n: int) -> list[can.Message]:
-        """Up to `n` of the frames waiting, without blocking: what `n` calls of `recv(0)` give a single
-        receiver with no filters set (`drivers.can.bus.BurstReceiver`)."""
-        rx, out = self._rx, []
-        with contextlib.suppress(IndexError):
-            for _ in range(min(n, len(rx))):
-                out.append(rx.popleft())
-        return out
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Deliver a copy of `msg` to every other bus of the channel (`timeout` is unused: a send never waits)."""

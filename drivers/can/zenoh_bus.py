@@ -52,6 +52,7 @@ from typing import Any
 import can
 import zenoh
 
+from drivers.can.bus import DequeReceiver
 from drivers.security import Security, load_security
 from drivers.zenoh_session import ZenohConfig, to_zenoh_config
 
@@ -178,7 +179,7 @@ def _endpoints(value: str | list[str] | None) -> list[str]:
     return [value] if isinstance(value, str) else list(value)
 
 
-class ZenohBus(can.BusABC):
+class ZenohBus(DequeReceiver, can.BusABC):
     """A CAN bus shared by every `ZenohBus` of the same channel on one Zenoh network.
 
     :param channel: bus name; frames travel on `can/<channel>/frames`.
@@ -408,19 +409,6 @@ class ZenohBus(can.BusABC):
             if not self._rx_ready.wait_for(lambda: rx, timeout):
                 return None, False
             return rx.popleft(), False
-
-    def rx_empty(self) -> bool:
-        """Whether no frame waits (`drivers.can.bus.BurstReceiver`)."""
-        return not self._rx
-
-    def take_waiting(self, n: int) -> list[can.Message]:
-        """Up to `n` of the frames waiting, without blocking: what `n` calls of `recv(0)` give a single
-        receiver with no filters set (`drivers.can.bus.BurstReceiver`)."""
-        rx, out = self._rx, []
-        with contextlib.suppress(IndexError):
-            for _ in range(min(n, len(rx))):
-                out.append(rx.popleft())
-        return out
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Publish one frame, express. BLOCK congestion control: waits while the network is congested."""
