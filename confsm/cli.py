@@ -195,7 +195,7 @@ def run_learner(args: argparse.Namespace, embedded: bool) -> int:
                 print(f"confsm: {where}, task(s) {', '.join(envs)}", file=sys.stderr, flush=True)
                 evaluators = make_evaluators(exp, heldouts, envs, out, progress=progress.say)
                 if args.record:
-                    _start_record(args.record, robot, stack, out / STORE)
+                    _start_record(args.record, robot, stack, out / STORE, envs.world, exp)
                 if args.view:
                     from confsm.robot_tools.view import RunView, close_stream, confidence_grids, open_stream
 
@@ -203,6 +203,13 @@ def run_learner(args: argparse.Namespace, embedded: bool) -> int:
                     stack.callback(close_stream, rec)
                     view = RunView(rec, out / STORE, confidence_grids(exp)).start()
                     stack.callback(view.close)
+                if args.foxglove is not None:
+                    from confsm.robot_tools.foxglove_run import RunLive
+
+                    session = envs.world.session if envs.world is not None else None
+                    live = RunLive(exp, robot, session, out / STORE, args.foxglove)
+                    stack.callback(live.close)
+                    progress.say(f"confsm: Foxglove live on ws://127.0.0.1:{live.port}")
                 from confsm.run.experiment import run_experiment  # torch: seconds, after the robot was found
 
                 run_experiment(
@@ -234,10 +241,13 @@ def run_learner(args: argparse.Namespace, embedded: bool) -> int:
     return 0
 
 
-def _start_record(path: str, robot: RobotConfig | None, stack: contextlib.ExitStack, store_path: Path) -> None:
-    """A run's recording: the CAN frames and joint angles on the robot's bus while it runs (none for the
-    planar arm), then the learner's steps from the store, also when the run fails."""
-    from confsm.robot_tools.record import McapLog, RobotRecorder, robot_metadata
+def _start_record(
+    path: str, robot: RobotConfig | None, stack: contextlib.ExitStack, store_path: Path, world: Any, exp: Any
+) -> None:
+    """A run's recording: the camera frames the learner used with their marker detections, the clock, the CAN
+    frames and joint angles on the robot's bus while it runs (none for the planar arm), then the learner's
+    steps from the store, also when the run fails."""
+    from confsm.robot_tools.record import McapLog, RobotRecorder, robot_metadata, run_markers
     from drivers.can.bus import make_bus
 
     out = McapLog(path, robot_metadata(robot) if robot is not None else None)
@@ -245,7 +255,8 @@ def _start_record(path: str, robot: RobotConfig | None, stack: contextlib.ExitSt
     if robot is not None:
         bus = make_bus(robot.can.bus)
         stack.callback(bus.shutdown)
-        stack.callback(RobotRecorder(out, robot, None, bus).close)
+        session = world.session if world is not None else None  # the run's own session to the robot
+        stack.callback(RobotRecorder(out, robot, session, bus, run_markers(exp)).close)
 
 
 def _finish_record(out: McapLog, store_path: Path) -> None:
@@ -425,7 +436,7 @@ def build_parser(full: bool = True) -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("sim", help="run a robot's side (a simulator daemon) from its robot config")
-    s.add_argument("robot", help="robot YAML, e.g. configs/robots/james.yaml")
+    s.add_argument("robot", help="robot YAML or a shipped name, e.g. james")
     add_set(s, "override a config value")
     s.set_defaults(func=cmd_sim)
 
@@ -439,12 +450,20 @@ def build_parser(full: bool = True) -> argparse.ArgumentParser:
         ("learn", cmd_learn, "run the learner as a daemon against a robot that is already up"),
     ):
         r = sub.add_parser(name, help=text)
-        r.add_argument("experiment", help="experiment YAML, e.g. configs/experiments/james_active.yaml")
+        r.add_argument("experiment", help="experiment YAML or a shipped name, e.g. james_active")
         r.add_argument("--out", help="run folder (default runs/<name>-<time>)")
         r.add_argument("--resume", action="store_true", help="continue the run in --out from its store")
-        r.add_argument("--record", metavar="FILE.mcap", help="record the run (CAN frames, joints, the steps) in MCAP")
+        r.add_argument(
+            "--record", metavar="FILE.mcap", help="record the run (frames used, detections, CAN, joints, steps) in MCAP"
+        )
         r.add_argument("--view", action="store_true", help="log the confidence maps and step modes to Rerun")
         r.add_argument("--view-save", metavar="FILE.rrd", help="with --view: write the Rerun stream to a file")
+        r.add_argument(
+            "--foxglove",
+            type=int,
+            metavar="PORT",
+            help="serve the run live to Foxglove on ws://127.0.0.1:PORT (0: any)",
+        )
         add_set(r)
         r.set_defaults(func=func)
 
@@ -529,6 +548,9 @@ def main(argv: list[str] | None = None) -> int:
             level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
         )
         logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL's INFO note on optional accelerators
+        from confsm.packaged import resolve_args
+
+        resolve_args(args)  # `confsm run james_active`: a shipped config by name
         return args.func(args)
     except Interrupted as e:
         progress.say(interrupted_line(command, args))
@@ -553,12 +575,13 @@ def user_error(e: Exception, command: str) -> str | None:
     extra), else None. The error types are imported here, not at start: `confsm --help` stays fast."""
     from confsm.run.folder import RunFolderError
     from drivers.can.bus import BusOpenError
+    from drivers.can.motion_control import NotCommander
     from drivers.config import ConfigError
     from drivers.extras import extra_for
 
     if isinstance(e, ConfigError):
         return f"confsm: config error: {e}"
-    if isinstance(e, (RunFolderError, BusOpenError)):
+    if isinstance(e, (RunFolderError, BusOpenError, NotCommander)):
         return f"confsm: {e}"
     if isinstance(e, OSError) and e.errno in USER_ERRNOS:  # the disk, the folder: what a user can mend
         return f"confsm: {command}: {e.strerror}: {e.filename}" if e.filename else f"confsm: {command}: {e}"

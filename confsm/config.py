@@ -82,6 +82,9 @@ class NetworkConfig:
     # Per-joint weights of the posture distance of `local_linear` (None: all 1); e.g. each joint's lever,
     # the arm length beyond it, so that the joints that move the hand most decide what is near.
     posture_weights: list[float] | None = None
+    # Issue #26 (`exploration.mode: active_goal_babbling`): learn those weights from the data, each joint's
+    # mean local Jacobian column norm (starting from `posture_weights`).
+    learn_weights: bool = True
     # Our choice: a fit that diverges to NaN is redone at half the rate, up to this many times
     # (`SensorimotorModels.fit`); 0 keeps the paper's eta whatever happens.
     divergence_retries: int = 4
@@ -139,6 +142,9 @@ class ConfidenceConfig:
             raise ValueError("alpha in [0, 1]")
 
 
+# The exploration modes that move to absolute postures (`confsm/core/baselines.py`, `confsm/core/goal_learner.py`).
+POSTURE_MODES = ("motor_babbling", "goal_babbling", "lp_goal_babbling", "active_goal_babbling")
+
 Goal = Literal["most_confident_neighbour", "least_confident_neighbour", "fixed", "uniform"]
 
 
@@ -156,7 +162,9 @@ class ExplorationConfig:
     after N clipped S-space steps toward it (0 = never).
     """
 
-    mode: Literal["active", "passive", "motor_babbling", "goal_babbling"] = "active"
+    mode: Literal[
+        "active", "passive", "motor_babbling", "goal_babbling", "lp_goal_babbling", "active_goal_babbling"
+    ] = "active"
     goal: Goal = "most_confident_neighbour"
     # `center` (a marker state): the principal points of the state's cameras, from the robot config
     # (`load_experiment` puts the numbers in).
@@ -169,9 +177,24 @@ class ExplorationConfig:
     # a random goal plus `nn_noise` degrees of Gaussian noise per joint (after `nn_bootstrap` random ones).
     # `pursuit_steps` N > 1: an S-space goal is pursued for up to N closed-loop steps (while within the
     # S-space draw) before a new one is chosen.
-    nn_noise: float = 3.0
+    nn_noise: float | None = None
     nn_bootstrap: int = 10
     pursuit_steps: int = 1
+    # Issue #26, the baselines at their authors' settings (`confsm/core/baselines.py`): goal babbling's jitter is
+    # `sigma_explo_ratio` of each joint's range where `nn_noise` is None (explauto: sigma_explo_ratio 0.1);
+    # `lp_goal_babbling` draws goals from explauto's `discretized_progress` interest model (`interest_cells`
+    # cells, `progress_window` competences each: its `default` 400 and 10).
+    sigma_explo_ratio: float = 0.1
+    interest_cells: int = 400
+    progress_window: int = 10
+    # Issue #26, `active_goal_babbling` (`confsm/core/goal_learner.py`): goals uniform or where competence
+    # progresses (`interest: progress`); S-space with probability C (`s_space: false`: U-space only); the
+    # forward model's inverse from the `inverse_candidates` postures nearest the goal in
+    # `inverse_iterations` Gauss-Newton steps.
+    interest: Literal["uniform", "progress"] = "uniform"
+    s_space: bool = True
+    inverse_candidates: int = 2
+    inverse_iterations: int = 3
     # `episode_steps` N > 0 (issue #16, goal babbling's episodes with the paper's switch inside): every
     # N steps the arm returns to `home` (None: the middle of the joint box) in one command, which is
     # counted but not learned from, and a goal uniform over the state range is drawn; each step of the
@@ -189,6 +212,12 @@ class ExplorationConfig:
             raise ValueError("goal_state for goal: fixed")
         if self.give_up_after_clipped < 0:
             raise ValueError("give_up_after_clipped >= 0 (0 = never)")
+        if self.sigma_explo_ratio < 0 or (self.nn_noise is not None and self.nn_noise < 0):
+            raise ValueError("sigma_explo_ratio >= 0 and nn_noise >= 0")
+        if min(self.interest_cells, self.inverse_candidates) < 1 or self.progress_window < 2:
+            raise ValueError("interest_cells >= 1, inverse_candidates >= 1 and progress_window >= 2")
+        if self.inverse_iterations < 0:
+            raise ValueError("inverse_iterations >= 0")
 
 
 @dataclass
@@ -304,7 +333,7 @@ class TaskConfig:
         ex, out = self.exploration, {}
         if self.network.context == "posture":
             out["network.context"] = (self.network.context, POSTURE)
-        if ex.mode in ("motor_babbling", "goal_babbling"):
+        if ex.mode in POSTURE_MODES:
             out["exploration.mode"] = (ex.mode, POSTURE)  # postures to remember and to move to
         if ex.memory_start:
             out["exploration.memory_start"] = (ex.memory_start, POSTURE)
@@ -339,7 +368,7 @@ class TaskConfig:
             raise ValueError("home_after_lost >= 0 (0 = never)")
         if self.network.kind == "local_linear" and self.network.context != "posture":
             raise ValueError("network.kind: local_linear needs network.context: posture")
-        needs_box = self.network.context == "posture" or self.exploration.mode in ("motor_babbling", "goal_babbling")
+        needs_box = self.network.context == "posture" or self.exploration.mode in POSTURE_MODES
         if needs_box and (self.joint_low is None or self.joint_high is None):
             raise ValueError("joint_low and joint_high for network.context: posture and the baselines")
         for box in (self.joint_low, self.joint_high):
@@ -452,6 +481,9 @@ class ExperimentConfig:
     steps_per_epoch: int = 30  # K (Table III)
     iterations: int = 10000  # L (Table III)
     dt: float = 1.0  # seconds between commands (Table III)
+    # The end-of-run figures (`confsm/run/figures.py`; `confsm report` draws them later from the run folder):
+    # off, a run costs about its algorithm (issue #26 point 5).
+    figures: bool = True
     # When the robot side's liveliness token vanishes (`confsm.run.robot_watch`): `exit` stops the run (exit
     # status 3, `--resume` continues it), `wait` waits for a robot side to come back and resumes then.
     # Also how long a learner started without a robot waits: `ClientTimeouts.connect`, or for ever.

@@ -43,7 +43,10 @@ FRAME_MAGIC = b"CFRM"
 FRAME_VERSION = 1
 _HEADER = struct.Struct("<4sBBHQdHHI")
 HEADER_SIZE = _HEADER.size  # 32
-FUTURE_SLACK = 1.0  # robot s a frame's stamp may be ahead of the clock's latest tick (it ticks every 10 ms)
+# Robot s the client's latest tick may trail the robot side's time beyond a frame period: robot sides publish
+# their time every 10 ms when free (sim `clock_period_ms`, `WallClockPublisher`), and a lockstep world stops at
+# a frame up to its 1 ms step after the frame's due time, one frame period at most after the stop the client has.
+TICK_LAG = 0.01
 ENCODINGS = ("rgb8", "jpeg")  # index = wire code
 
 
@@ -264,11 +267,15 @@ class CameraSubscriber(Closing):
     Malformed payloads are counted in `malformed`, logged and skipped (never raised into Zenoh's
     thread); `received` counts every arrival. Well-formed frames that disagree with the camera's
     `info` (size, encoding: given, or taken from the first `info()` answer) or carry a stamp that
-    is not finite are rejected the same way, counted by kind in `rejected`; with a `clock`,
-    `frame_after` also rejects a frame stamped more than FUTURE_SLACK robot seconds in the future.
+    is not finite are rejected, counted by kind in `rejected` and never become the newest frame;
+    the first rejection of each kind is logged (one warning line naming the camera), the rest only
+    counted, so a forged stream cannot flood the log.
 
-    With a `clock`, `frame_after` waits through it (`RobotTime.wait_for`), so that a lockstep
-    simulator knows the learner waits for this camera and renders it.
+    With a `clock` (which needs `info`: its rate bounds the stamps), every arrival's header is checked
+    in Zenoh's thread, and a frame stamped more than one frame period (plus TICK_LAG) after the
+    clock's robot time is rejected as `future`: it can neither displace the real newest frame nor
+    count in a lockstep tick's barrier. `frame_after` waits through the clock (`RobotTime.wait_for`),
+    so that a lockstep simulator knows the learner waits for this camera and renders it.
     """
 
     def __init__(
@@ -292,6 +299,9 @@ class CameraSubscriber(Closing):
         self._on_frame = on_frame
         self._clock = clock
         if clock is not None:
+            if info is None:
+                raise ValueError(f"{image_key(robot, name)}: a subscriber with a clock needs the camera's info")
+            clock.now()  # it has time before any arrival asks it (arrivals must not wait for a first tick)
             clock.track(cameras=True)
         self._cond = threading.Condition(threading.Lock())
         self._pending: zenoh.ZBytes | bytes | None = None  # newest payload, not decoded yet
@@ -303,7 +313,7 @@ class CameraSubscriber(Closing):
         self.malformed = 0
         self.callback_errors = 0
         self.expected = info  # what every frame must match (None: not known yet)
-        self.rejected: collections.Counter[str] = collections.Counter()  # by kind: size, encoding, stamp
+        self.rejected: collections.Counter[str] = collections.Counter()  # by kind: size, encoding, stamp, future
         self._sub = None if on_demand else self._declare()
 
     def _declare(self) -> zenoh.Subscriber:
@@ -311,20 +321,32 @@ class CameraSubscriber(Closing):
         return self._session.declare_subscriber(image_key(self.robot, self.name), on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        # With a clock the frame's stamp is counted on arrival (the lockstep barrier): copy the payload here,
-        # once (ZBytes has no buffer view), so that the header can be read and the decode copies nothing more.
-        payload = sample.payload.to_bytes() if self._clock is not None else sample.payload
-        if len(payload) < HEADER_SIZE:
-            self._arrived(error=f"short payload: {len(payload)} bytes, header alone is {HEADER_SIZE}")
+        if self._clock is None:
+            payload = sample.payload
+            if len(payload) < HEADER_SIZE:
+                self._arrived(error=f"short payload: {len(payload)} bytes, header alone is {HEADER_SIZE}")
+            else:
+                self._arrived(pending=payload)
+            return
+        # With a clock the header is checked on arrival (a forged frame must not displace the real newest one)
+        # and the stamp counted (the lockstep barrier): copy the payload here, once (ZBytes has no buffer
+        # view), so that the header can be read and the decode copies nothing more.
+        payload = sample.payload.to_bytes()
+        now = self._clock.now()  # before our lock: the clock holds its own while it asks `newest_after`
+        try:
+            _, stamp, w, h, enc = parse_header(payload)
+        except ValueError as e:
+            self._arrived(error=e)
         else:
-            self._arrived(pending=payload)
+            self._arrived(pending=payload, header=(stamp, w, h, enc, now))
 
     def _on_sample_decode(self, sample: zenoh.Sample) -> None:
+        now = None if self._clock is None else self._clock.now()
         try:
             frame, error = decode_frame(sample.payload.to_bytes()), None
         except ValueError as e:
             frame, error = None, e
-        if not self._arrived(frame=frame, error=error):
+        if not self._arrived(frame=frame, error=error, now=now):
             return
         try:
             self._on_frame(frame)
@@ -334,49 +356,70 @@ class CameraSubscriber(Closing):
             log.exception("%s: on_frame raised on frame %d", image_key(self.robot, self.name), frame.seq)
 
     def _arrived(
-        self, pending: zenoh.ZBytes | bytes | None = None, frame: Frame | None = None, error: object = None
+        self,
+        pending: zenoh.ZBytes | bytes | None = None,
+        frame: Frame | None = None,
+        error: object = None,
+        header: tuple[float, int, int, str, float] | None = None,
+        now: float | None = None,
     ) -> bool:
-        """Count a payload that arrived: skip it if malformed (`error`), reject a decoded `frame` that fails
-        the checks, else keep it as the newest (the undecoded `pending`, or `frame`), wake `frame_after`'s
-        waiters and count the image on the clock. True if it was kept."""
+        """Count a payload that arrived: skip it if malformed (`error`), reject a decoded `frame` (or the
+        `header` of a `pending` one: stamp, width, height, encoding, robot time) that fails the checks, else
+        keep it as the newest (the undecoded `pending`, or `frame`), wake `frame_after`'s waiters and count
+        the image on the clock. True if it was kept."""
+        if frame is not None:
+            header = (frame.stamp, frame.width, frame.height, frame.encoding, now)
         with self._cond:
             self.received += 1
             if error is not None:
                 self._skip(error)
                 return False
-            if frame is None:
-                self._pending = pending
-            elif (why := self._check(frame)) is not None:
+            if header is not None and (why := self._check(*header)) is not None:
                 self._reject(*why)
                 return False
+            if frame is None:
+                self._pending = pending
             else:
                 self._frame = frame
             if self._waiting:
                 self._cond.notify_all()
         if self._clock is not None:  # the lockstep barrier counts frames by their capture stamp
-            stamp = frame.stamp if frame is not None else _HEADER.unpack_from(pending)[5]
-            self._clock.count(images=(stamp,))
+            self._clock.count(images=(header[0],))
         return True
 
     def _skip(self, why: object) -> None:
         self.malformed += 1
         log.warning("%s: skipped malformed frame (%s)", image_key(self.robot, self.name), why)
 
-    def _check(self, frame: Frame) -> tuple[str, str] | None:
-        """(kind, why) if the frame cannot be trusted, else None."""
-        if not math.isfinite(frame.stamp):
-            return "stamp", f"stamp {frame.stamp} is not finite"
+    def _check(
+        self, stamp: float, width: int, height: int, encoding: str, now: float | None = None
+    ) -> tuple[str, str] | None:
+        """(kind, why) if a frame of this header cannot be trusted (with `now`, the robot time), else None."""
+        if not math.isfinite(stamp):
+            return "stamp", f"stamp {stamp} is not finite"
         info = self.expected
         if info is not None:
-            if (frame.width, frame.height) != (info.width, info.height):
-                return "size", f"{frame.width}x{frame.height}, the camera's info says {info.width}x{info.height}"
-            if frame.encoding != info.encoding:
-                return "encoding", f"encoding {frame.encoding}, the camera's info says {info.encoding}"
+            if (width, height) != (info.width, info.height):
+                return "size", f"{width}x{height}, the camera's info says {info.width}x{info.height}"
+            if encoding != info.encoding:
+                return "encoding", f"encoding {encoding}, the camera's info says {info.encoding}"
+            if now is not None and stamp > now + 1.0 / info.rate_hz + TICK_LAG:
+                return "future", (
+                    f"stamp {stamp:.6f} is {stamp - now:.3f} s after robot time {now:.6f}, more than one frame "
+                    f"period ({1.0 / info.rate_hz:.3f} s at {info.rate_hz:g} Hz)"
+                )
         return None
 
     def _reject(self, kind: str, why: str) -> None:
+        """Count a rejected frame; log only the first of each kind (a forged stream must not flood the log)."""
         self.rejected[kind] += 1
-        log.warning("%s: rejected frame (%s)", image_key(self.robot, self.name), why)
+        if self.rejected[kind] == 1:
+            log.warning(
+                "%s: rejected frame (%s); further %s rejections are counted in `rejected`, not logged",
+                image_key(self.robot, self.name),
+                why,
+                kind,
+            )
 
     def _newest(self) -> Frame | None:
         """Decode the pending payload if any; called with the condition held."""
@@ -389,21 +432,15 @@ class CameraSubscriber(Closing):
             except ValueError as e:
                 self._skip(e)
             else:
-                if (why := self._check(frame)) is not None:
+                # With a clock the header was checked on arrival, against the robot time then.
+                why = None
+                if self._clock is None:
+                    why = self._check(frame.stamp, frame.width, frame.height, frame.encoding)
+                if why is not None:
                     self._reject(*why)
                 else:
                     self._frame = frame
         return self._frame
-
-    def _reject_future(self, frame: Frame, now: float) -> bool:
-        """Reject `frame` (and forget it) if it is stamped beyond robot time `now` + FUTURE_SLACK."""
-        if not frame.stamp > now + FUTURE_SLACK:
-            return False
-        with self._cond:
-            self._reject("future", f"stamp {frame.stamp:.6f} is {frame.stamp - now:.3f} s after robot time {now:.6f}")
-            if self._frame is frame:
-                self._frame = None
-        return True
 
     def latest(self) -> Frame | None:
         """The newest frame received so far, or None."""
@@ -449,7 +486,9 @@ class CameraSubscriber(Closing):
         newest = "none" if frame is None else f"{frame.stamp:.6f}"
         return FrameTimeout(
             f"{self.robot}/cam/{self.name}: no frame captured after t={t:.6f} within {timeout:g} s "
-            f"(newest stamp seen: {newest}, {self.received} received, {self.malformed} malformed)"
+            f"(newest stamp seen: {newest}, {self.received} received, {self.malformed} malformed"
+            + "".join(f", {n} rejected ({kind})" for kind, n in sorted(self.rejected.items()))
+            + ")"
         )
 
     def _wait_after(self, t: float, timeout: float) -> Frame:
@@ -508,14 +547,9 @@ def frames_after(cameras: Sequence[CameraSubscriber], t: float, timeout: float) 
             return len(found) == len(cameras)
 
         deadline = time.monotonic() + timeout
-        while True:
+        while len(found) < len(cameras):
             left = deadline - time.monotonic()
             waiting = [c.name for c in cameras if c.name not in found]
             if left <= 0 or not clock.wait_for(ready, left, cameras=waiting):
                 raise next(c._timeout(t, timeout, c.latest()) for c in cameras if c.name not in found)
-            now = clock.now()  # outside the wait: the clock's lock is not held here
-            for cam in cameras:
-                if cam._reject_future(found[cam.name], now):
-                    del found[cam.name]
-            if len(found) == len(cameras):
-                return [found[c.name] for c in cameras]
+        return [found[c.name] for c in cameras]

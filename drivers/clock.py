@@ -38,6 +38,7 @@ log = logging.getLogger(__name__)
 _TICK = struct.Struct("<dQQQBII")
 _LOCKSTEP = 1
 _PACED = 2  # a lockstep world running free because no lockstep client is attached (`sim.sync: auto`)
+_LOST = 4  # a stop at the same time: the world answered every frame but its bus lost some (`Tick.lost`)
 HELLO_PERIOD = 0.2  # wall s between announcements of a client that has seen no tick yet
 BARRIER_TIMEOUT = 1.0  # wall s a tick waits for the frames it counts before it is applied anyway
 
@@ -81,17 +82,21 @@ class Tick:
     images: int = 0  # camera frames the robot had published then
     lockstep: bool = False
     paced: bool = False  # a lockstep world between clients, paced at its realtime factor: not a stop
-    burst: int = 0  # of `frames`, those the cards sent during the advance to this stop
+    burst: int = 0  # of `frames`, those the cards sent during the advance to this stop (`lost`: since the last)
     burst_images: int = 0  # of `images`, those published during the advance
+    # No advance: while a client waited for a reply the world answered every frame it received, and its bus lost
+    # a frame meanwhile (a query or a reply): what a waiter holds for at this time is not coming.
+    lost: bool = False
 
     def encode(self) -> bytes:
-        flags = (_LOCKSTEP if self.lockstep else 0) | (_PACED if self.paced else 0)
+        flags = (_LOCKSTEP if self.lockstep else 0) | (_PACED if self.paced else 0) | (_LOST if self.lost else 0)
         return _TICK.pack(self.time, self.seq, self.frames, self.images, flags, self.burst, self.burst_images)
 
     @classmethod
     def decode(cls, data: bytes) -> Tick:
         t, seq, frames, images, flags, burst, burst_images = _TICK.unpack(data)
-        return cls(t, seq, frames, images, bool(flags & _LOCKSTEP), bool(flags & _PACED), burst, burst_images)
+        lockstep, paced, lost = bool(flags & _LOCKSTEP), bool(flags & _PACED), bool(flags & _LOST)
+        return cls(t, seq, frames, images, lockstep, paced, burst, burst_images, lost)
 
 
 class ClockPublisher(Closing):
@@ -112,8 +117,9 @@ class ClockPublisher(Closing):
         paced: bool = False,
         burst: int = 0,
         burst_images: int = 0,
+        lost: bool = False,
     ) -> None:
-        self._pub.put(Tick(t, seq, frames, images, lockstep, paced, burst, burst_images).encode())
+        self._pub.put(Tick(t, seq, frames, images, lockstep, paced, burst, burst_images, lost).encode())
 
     def close(self) -> None:
         self._pub.undeclare()
@@ -167,6 +173,8 @@ class Clock(Turns, Closing):
         # and cameras opened, never count; a client joining a running world waits for nothing it cannot get).
         self._fresh = 0
         self._fresh_images = 0
+        self._here = 0  # CAN frames from the cards stamped at the latest tick's time that arrived after it (replies)
+        self._give_up = False  # a `Tick.lost` came while a participant ran: its next wait, if a hold, gives up
         self._can = self._cams = False  # whether the tick barrier counts CAN frames, camera frames
         self.barrier_timeouts = 0
         self._number = 0
@@ -210,9 +218,12 @@ class Clock(Turns, Closing):
         tick = self._pending
         if tick is None:
             return
-        behind = self._t is not None and (
-            (self._can and self._fresh < tick.burst) or (self._cams and self._fresh_images < tick.burst_images)
-        )
+        if tick.lost:  # the frames it counts are the replies at the current time
+            behind = self._can and self._here < tick.burst
+        else:
+            behind = self._t is not None and (
+                (self._can and self._fresh < tick.burst) or (self._cams and self._fresh_images < tick.burst_images)
+            )
         if behind and not force:
             return
         if behind:
@@ -228,11 +239,21 @@ class Clock(Turns, Closing):
                 self._fresh_images,
                 BARRIER_TIMEOUT,
             )
-        self._fresh = self._fresh_images = 0
+        self._fresh = self._fresh_images = self._here = 0
         self._pending = None
         self._t, self._seq, self._lockstep = tick.time, tick.seq, True
+        if tick.lost:
+            self._lost_reply()
         self._cond.notify_all()
         self._schedule()
+
+    def _lost_reply(self) -> None:
+        """A `Tick.lost`: the holds in progress give up (as if their timeout had passed; the caller asks again),
+        or, while a participant runs, its next wait if that is a hold. Lock held."""
+        holds = [w for w in self._waits.values() if w.holds and not w.timed_out]
+        for w in holds:
+            w.timed_out = True
+        self._give_up = not holds and self._holder is not None
 
     # ------------------------------------------------------------ turns in lockstep (`Turns`)
 
@@ -273,8 +294,12 @@ class Clock(Turns, Closing):
         with self._cond:
             self._sent += sent
             if self._t is not None:
-                after = self._t + TIME_TOLERANCE
-                self._fresh += sum(1 for s in received if s > after)
+                after, here = self._t + TIME_TOLERANCE, self._t - TIME_TOLERANCE
+                for s in received:
+                    if s > after:
+                        self._fresh += 1
+                    elif s >= here:
+                        self._here += 1
                 self._fresh_images += sum(1 for s in images if s > after)
             if not self._lockstep:
                 if images:
@@ -350,6 +375,9 @@ class Clock(Turns, Closing):
             if not self._participates():
                 raise RuntimeError(f"{clock_key(self.robot)}: a thread waited in lockstep without being a participant")
             w = Wait(until, ready, cameras)
+            if self._give_up:
+                self._give_up = False
+                w.timed_out = w.holds
             self._wait_turn(w, deadline)
             return not w.timed_out or w.ready() or (w.until is not None and reached(self._t, w.until))
 

@@ -11,6 +11,8 @@ EXTRAS = {
     "matplotlib": "learn",
     "mcap": "tools",
     "rerun": "tools",
+    "rosbags": "ros2",
+    "foxglove": "foxglove",
     "dask": "cluster",
     "distributed": "cluster",
 }

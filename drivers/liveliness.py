@@ -7,6 +7,9 @@ disappears within milliseconds (its TCP link closes); a hung one after the trans
 Beside each token a second one, `<robot>/alive/<daemon>/<instance>`, names the instance: the Zenoh id
 of the declaring session, new for every start of a daemon. A watcher reports it (`instance(daemon)`)
 and never as a daemon of its own, so a learner can tell which robot instance produced a sample.
+
+A daemon of the robot side (any but a client, `client-<id>`) is the hub its clients connect to: it mirrors
+their claims of the robot's parts (drivers/claims.py), which one client cannot see of another without it.
 """
 
 from __future__ import annotations
@@ -19,6 +22,42 @@ import zenoh
 
 def alive_key(robot: str, daemon: str) -> str:
     return f"{robot}/alive/{daemon}"
+
+
+MIRROR = "mirror"  # the last chunk of a claim's copy on the robot side
+
+
+def claim_key(robot: str, part: str) -> str:
+    return f"{robot}/claim/{part}"
+
+
+class ClaimMirror:
+    """On the robot side: a copy of every claim of `robot` its session sees, for the clients that see only it."""
+
+    def __init__(self, session: zenoh.Session, robot: str):
+        self.session = session
+        self._lock = threading.Lock()
+        self._copies: dict[str, zenoh.LivelinessToken] = {}
+        self._closed = False
+        self._sub = session.liveliness().declare_subscriber(claim_key(robot, "*/*"), self._on_sample, history=True)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                if key not in self._copies and not self._closed:
+                    self._copies[key] = self.session.liveliness().declare_token(f"{key}/{MIRROR}")
+                return
+            copy = self._copies.pop(key, None)
+        if copy is not None:
+            copy.undeclare()
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        with self._lock:
+            copies, self._copies, self._closed = list(self._copies.values()), {}, True
+        for copy in copies:
+            copy.undeclare()
 
 
 def robots_alive(session: zenoh.Session, daemons: tuple[str, ...], timeout: float = 1.0) -> list[str]:
@@ -37,10 +76,17 @@ class LivelinessTimeout(TimeoutError):
     """A daemon did not appear (or disappear) within the timeout."""
 
 
+CLIENT_DAEMONS = "client-"  # the liveliness names of the robot's clients begin so (drivers.lockstep.CLIENT_PREFIX)
+
+
 class AliveToken:
-    """The two tokens of one daemon: `<robot>/alive/<daemon>` and its instance's."""
+    """The two tokens of one daemon: `<robot>/alive/<daemon>` and its instance's (and, on the robot side, the
+    mirror of the clients' claims)."""
 
     def __init__(self, session: zenoh.Session, robot: str, daemon: str):
+        self._mirror = None
+        if not daemon.startswith(CLIENT_DAEMONS):
+            self._mirror = ClaimMirror(session, robot)
         self.instance = str(session.info.zid())
         # The instance first: a watcher that sees the daemon appear finds its instance already there.
         self._instance = session.liveliness().declare_token(f"{alive_key(robot, daemon)}/{self.instance}")
@@ -49,6 +95,8 @@ class AliveToken:
     def undeclare(self) -> None:
         self._token.undeclare()
         self._instance.undeclare()
+        if self._mirror is not None:
+            self._mirror.close()
 
 
 def declare_alive(session: zenoh.Session, robot: str, daemon: str) -> AliveToken:

@@ -17,6 +17,10 @@ The protocol, on `<robot>/clock` and `<robot>/sync/<client>`:
 - A client that has just seen a tick first waits until its bus has delivered as many frames from
   the cards as the tick counts (the bus and Zenoh are separate channels), so every encoder
   broadcast and reply stamped up to the tick is in the host driver before any task reads it.
+- A lossy bus (`drivers.can.bus.ReportsFaults`) loses frames on purpose: both sides count what the wire
+  carried, and when the world's bus lost a frame while a client holds, the world answers everything it
+  received and then stops again at the same time with the `lost` flag, counting the replies it sent since
+  its last stop: the holds give up and ask again (a lost frame costs one retry, never the world).
 - Clients announce themselves with a liveliness token `<robot>/alive/client-<id>`; one whose token
   vanishes no longer holds the world. With no client the world holds still.
 """
@@ -131,6 +135,12 @@ class LockstepServer:
         """Whether a client has not seen tick `seq` (it joined after it, or is still starting): tick again."""
         with self._cond:
             return any(a.ack < seq for a in self._clients.values())
+
+    def holding(self, seq: int) -> bool:
+        """Whether every client has seen tick `seq` and one of them waits for a reply at its time."""
+        with self._cond:
+            clients = self._clients.values()
+            return bool(clients) and all(a.ack == seq for a in clients) and any(a.hold for a in clients)
 
     def rebase(self, frames_received: int) -> None:
         """Clients attach to a world that had none, which has received `frames_received` frames so far."""

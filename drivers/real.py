@@ -32,7 +32,7 @@ from drivers.camera import CameraPublisher
 from drivers.camera_config import CameraConfig
 from drivers.clock import WallClockPublisher
 from drivers.liveliness import declare_alive
-from drivers.robot import RobotConfig
+from drivers.robot import RobotConfig, close_outlets, start_outlets, unsecured_line
 from drivers.teardown import release
 from drivers.zenoh_session import open_session
 
@@ -152,6 +152,7 @@ class RealRobot:
         self.cameras: dict[str, CaptureCamera] = {}
         self.clock: WallClockPublisher | None = None
         self._token = None
+        self.outlets: list = []  # ROS 2 and Foxglove, by config (drivers.robot.start_outlets)
         self._started = False
         self._stopped = threading.Event()
         self.error: BaseException | None = None  # nothing here ends on its own: a camera that fails is counted
@@ -170,6 +171,7 @@ class RealRobot:
                 cam.start()
             self.clock = WallClockPublisher(self.session, self.cfg.name, self.clock_period)
             self._token = declare_alive(self.session, self.cfg.name, DAEMON)
+            self.outlets = start_outlets(self.cfg, self.session)
         except BaseException:
             self.stop()
             raise
@@ -180,6 +182,8 @@ class RealRobot:
             {n: c.source for n, c in self.cameras.items()},
             self.cfg.can.bus,
         )
+        if (unsecured := unsecured_line(self.cfg, own_session=self._own_session)) is not None:
+            log.warning("%s", unsecured)
         return self
 
     def wait(self, timeout: float | None = None) -> bool:
@@ -189,6 +193,7 @@ class RealRobot:
     def stop(self) -> None:
         """Undeclare everything, release the cameras, close an own session. Idempotent."""
         self._stopped.set()
+        close_outlets(self.outlets)
         release(self, ("_token", "undeclare"), ("clock", "close"))
         for cam in self.cameras.values():
             cam.close()

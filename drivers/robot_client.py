@@ -9,9 +9,11 @@
 
 The stages follow ros2_control's hardware life cycle (on_configure / on_activate / on_deactivate) and
 LeRobot's connect / disconnect: a failure names the stage and the part, nothing moves before
-`activate()`, and `close()` is safe at any stage. What is passed in (a session, a bus, a clock) is used
-and left open; what the client opens it closes. `cancel()` is for a robot that is gone (the learner's
-watch on its liveliness says so): every wait in its time ends, connecting included.
+`activate()`, and `close()` is safe at any stage. Each configured part is claimed (drivers/claims.py) as
+`holder`: a part another client holds is read-only here, and commanding it raises a one-line refusal.
+What is passed in (a session, a bus, a clock) is used and left open; what the client opens it closes.
+`cancel()` is for a robot that is gone (the learner's watch on its liveliness says so): every wait in its
+time ends, connecting included.
 
 Two Protocols are the seams on either side: `RobotDriver` is what brings a robot side up (a simulator,
 `sim_bridge.daemon:SimBridge`, or a real robot's `drivers.real:RealRobot`, named by `driver:` in a robot
@@ -26,9 +28,10 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
-from drivers.camera import CameraSubscriber
+from drivers.camera import CameraInfo, CameraSubscriber
 from drivers.can.bus import make_bus
 from drivers.can.motion_control import MotionControl, MotionControlError
+from drivers.claims import PartClaim, holder_name
 from drivers.clock import Clock, RobotTime
 from drivers.robot import RobotConfig
 from drivers.turns import Cancelled, ErrorFactory
@@ -85,12 +88,15 @@ class RobotClient:
         clock: RobotTime | None = None,
         timeouts: ClientTimeouts | None = None,
         zenoh: ZenohConfig | None = None,
+        role: str = "learner",
     ):
         self.robot = robot
+        self.holder = holder_name(role)  # the name this client's claims go by
         self.session, self.bus, self.clock = session, bus, clock
         self.timeouts = timeouts or ClientTimeouts()
         self.zenoh = zenoh  # the session to open when none is passed in (default: the robot config's)
         self.parts: dict[str, MotionControl] = {}
+        self.claims: dict[str, PartClaim] = {}
         self.active: set[str] = set()
         self.cameras: dict[str, CameraSubscriber] = {}
         self.stage = "unconnected"
@@ -148,7 +154,12 @@ class RobotClient:
                 clock=self.clock,
                 reply_timeout=t.reply,
                 stale_after=t.encoders,
-            ).open()
+            )
+            if name not in self.claims:
+                self.claims[name] = PartClaim(self.session, self.robot.name, name, self.holder)
+                self.claims[name].acquire()
+            mc.guard = self.claims[name].check
+            mc.open()
             found: dict = {}
             deadline = time.monotonic() + t.connect
             while not set(mc.boards) <= set(found) and time.monotonic() < deadline:
@@ -181,7 +192,10 @@ class RobotClient:
             mc.close()
         for cam in self.cameras.values():
             cam.close()
+        for claim in self.claims.values():
+            claim.close()
         self.parts.clear()
+        self.claims.clear()
         self.active.clear()
         self.cameras.clear()
         while self._owned:
@@ -217,7 +231,9 @@ class RobotClient:
 
         `on_demand` (default: unless the robot runs in lockstep) subscribes only while waiting for a frame:
         one frame per step is all a learner reads. A lockstep world renders only for a waiting client anyway,
-        and a standing subscription cannot miss the first frame after it is declared.
+        and a standing subscription cannot miss the first frame after it is declared. Every frame is checked
+        against the robot config's camera (size, encoding; a stamp at most one frame period ahead of the
+        clock): those that differ are rejected and counted in the subscriber's `rejected`.
         """
         self._need("connected", "configured", "active")
         if name not in self.cameras:
@@ -227,11 +243,13 @@ class RobotClient:
                 )
             if on_demand is None:
                 on_demand = not self.clock.lockstep
-            sub = CameraSubscriber(self.session, self.robot.name, name, on_demand=on_demand, clock=self.clock)
+            info = CameraInfo.from_config(self.robot.cameras[name])
+            sub = CameraSubscriber(
+                self.session, self.robot.name, name, on_demand=on_demand, clock=self.clock, info=info
+            )
             if not on_demand:
-                # Frames are checked against the camera's own description from now on; and the query's reply
-                # comes back on the link the subscription went out on, so the robot side routes the next
-                # frame to it (a lockstep world renders a frame once, for the clients waiting).
+                # The query's reply comes back on the link the subscription went out on, so the robot side
+                # routes the next frame to it (a lockstep world renders a frame once, for the clients waiting).
                 try:
                     sub.info(self.timeouts.connect)
                 except BaseException:

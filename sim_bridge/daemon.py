@@ -59,7 +59,7 @@ from drivers.clock import ClockPublisher
 from drivers.config import ConfigError
 from drivers.liveliness import LivelinessWatcher, declare_alive
 from drivers.lockstep import LockstepServer
-from drivers.robot import RobotConfig, load_robot
+from drivers.robot import RobotConfig, close_outlets, load_robot, start_outlets, unsecured_line
 from drivers.sim_state import STATE_VERSION, state_key
 from drivers.teardown import release, stop_on_signals
 from drivers.zenoh_session import open_session
@@ -128,6 +128,7 @@ class SimBridge:
         self.sync: LockstepServer | None = None
         self._token = None
         self._state_queryable = None
+        self.outlets: list = []  # ROS 2 and Foxglove, by config (drivers.robot.start_outlets)
         try:
             self.bus = make_bus(robot_cfg.can.bus)
             # A MuJoCo actuator's set point is a plain write: cards holding still skip the steps between
@@ -153,6 +154,8 @@ class SimBridge:
         self._next_due = min(self._due_ms.values(), default=math.inf)
         self._seq = 0  # lockstep stops made
         self._burst = (0, 0)  # CAN and camera frames sent during the advance to the latest stop
+        self._ticked = (0, 0)  # the cards' frames sent and the bus's frames lost when the latest stop was published
+        self._last_tick: tuple = ()  # what that stop's `ClockPublisher.publish` was given
         self._requests: collections.deque[_StateRequest] = collections.deque()
         # The state the next lockstep client starts from, and whether its epoch moves to the present: an auto
         # world starts its first client as it was built unless someone commanded it before (frames came in).
@@ -164,8 +167,15 @@ class SimBridge:
         if self._thread is not None:
             raise RuntimeError("sim bridge already started")
         self._token = declare_alive(self.session, self.cfg.name, DAEMON)
+        try:
+            self.outlets = start_outlets(self.cfg, self.session)
+        except BaseException:
+            release(self, ("_token", "undeclare"))
+            raise
         self._thread = threading.Thread(target=self._run, name=f"SimBridge-{self.cfg.name}", daemon=True)
         self._thread.start()
+        if (unsecured := unsecured_line(self.cfg, own_session=self._own_session)) is not None:
+            log.warning("%s", unsecured)
         return self
 
     def wait(self, timeout: float | None = None) -> bool:
@@ -186,6 +196,7 @@ class SimBridge:
         self._release()
 
     def _release(self) -> None:
+        close_outlets(self.outlets)
         release(self, ("_state_queryable", "undeclare"), ("sync", "close"), ("_token", "undeclare"))
         for pub in self.cameras.values():
             pub.close()
@@ -333,11 +344,13 @@ class SimBridge:
         self._burst = (0, 0)
         self._tick()
 
-    def _tick(self, paced: bool = False) -> None:
+    def _tick(self, paced: bool = False, lost: bool = False) -> None:
         """Publish the stop (`drivers.clock.Tick`) with what the advance to it sent (`_burst`)."""
         burst, images = self._burst
         t, frames = self.epoch + self.world.time, self.rack.frames_sent
-        self.clock.publish(t, self._seq, frames, self._images(), True, paced, burst, images)
+        self._ticked = (frames, self.rack.frames_lost)
+        self._last_tick = (t, self._seq, frames, self._images(), True, paced, burst, images, lost)
+        self.clock.publish(*self._last_tick)
 
     def _quiet_ms(self, target: int | float) -> int:
         """How many ms physics may advance in one call from now: up to the next ms at which a card needs a
@@ -422,8 +435,15 @@ class SimBridge:
                 if rack.frames_received < sync.frames_sent():
                     rack.service(world.time, timeout=HOLD_WAIT)  # a client's frames are on their way
                     continue
+                if rack.frames_lost != self._ticked[1] and sync.holding(self._seq):
+                    # Every frame is answered and the bus lost one: the holders give up (`Tick.lost`).
+                    self._seq += 1
+                    self._burst = (rack.frames_sent - self._ticked[0], 0)
+                    self._tick(lost=True)
+                    ticked = time.monotonic()
+                    continue
                 if sync.stale(self._seq) and time.monotonic() - ticked > RETICK:
-                    self._tick()
+                    self.clock.publish(*self._last_tick)  # the same stop again, for a client that missed it
                     ticked = time.monotonic()
                 sync.wait(HOLD_WAIT)
                 continue

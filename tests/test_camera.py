@@ -8,6 +8,7 @@ import struct
 import threading
 import time
 
+import can
 import numpy as np
 import pytest
 from proc_camera import ROBOT, pattern
@@ -25,6 +26,9 @@ from drivers.camera import (
     parse_header,
 )
 from drivers.camera_config import CameraConfig
+from drivers.clock import Clock, ClockPublisher
+from drivers.robot import RobotConfig
+from drivers.robot_client import RobotClient
 
 W, H = 320, 240
 
@@ -334,39 +338,107 @@ def test_frames_that_disagree_with_the_camera_info_or_carry_a_bad_stamp_are_reje
             wait_until(lambda before=before: sub.received > before)
             assert sub.latest().seq == 1, kind  # rejected: the last good frame stays the newest
         assert sub.rejected == {"size": 1, "encoding": 1, "stamp": 2} and sub.malformed == 0
-        assert len([r for r in caplog.records if "rejected frame" in r.getMessage()]) == len(bad)
+        # the first rejection of each kind is logged, not every frame (a forged stream must not flood the log)
+        assert len([r for r in caplog.records if "rejected frame" in r.getMessage()]) == 3
         put(session, "checked", 9, 9.0)
         assert sub.frame_after(1.0, timeout=20).seq == 9
 
 
-def test_a_frame_stamped_in_the_future_is_rejected_and_counted(session):
-    class Clock:  # robot time 100 s; frames_after waits through it
-        lockstep = False
+@contextlib.contextmanager
+def robot_clock(session, t: float):
+    """A `Clock` on this session at robot time `t`, free running (its robot side ticks `t` until it has it)."""
+    pub = ClockPublisher(session, ROBOT)
+    stop = threading.Event()
 
-        def now(self):
-            return 100.0
+    def tick() -> None:
+        while not stop.wait(0.005):
+            pub.publish(t)
 
-        def track(self, **kw):
-            pass
+    thread = threading.Thread(target=tick)
+    thread.start()
+    try:
+        with Clock(session, ROBOT, first_timeout=20) as clock:
+            assert clock.now() == t
+            stop.set()
+            thread.join()
+            yield clock
+    finally:
+        stop.set()
+        thread.join()
+        pub.close()
 
-        def count(self, **kw):
-            pass
 
-        def wait_for(self, ready, timeout, until=None, cameras=()):
-            deadline = time.monotonic() + timeout
-            while not ready():
-                if time.monotonic() > deadline:
-                    return False
-                time.sleep(0.005)
-            return True
+def test_a_frame_stamped_more_than_a_frame_period_ahead_of_robot_time_is_rejected_and_counted(session, caplog):
+    """Old code let a frame stamped up to 1 s ahead through: a forged stream at now + 0.5 s hid every real frame.
+    Now an arrival stamped more than one frame period (1/30 s here, plus TICK_LAG) after the clock's robot time
+    is rejected on the way in and never displaces the real newest frame; a frame one period ahead, where a
+    lockstep world's next stop puts it, still passes."""
+    info = CameraInfo(W, H, 200.0, 200.0, W / 2, H / 2, "rgb8", 30.0)
+    caplog.set_level(logging.WARNING, logger="drivers.camera")
+    with (
+        robot_clock(session, 100.0) as clock,
+        CameraSubscriber(session, ROBOT, "future", clock=clock, info=info) as sub,
+    ):
+        n = 50
+        for i in range(1, n + 1):  # real frames at robot time, each chased by a forged one at now + 0.5 s
+            put(session, "future", 2 * i - 1, 99.0 + i * 0.01)
+            put(session, "future", 2 * i, 100.5)
+        wait_until(lambda: sub.received == 2 * n)
+        assert sub.rejected == {"future": n}
+        frame = sub.frame_after(99.0, timeout=20)
+        assert (frame.seq, frame.stamp) == (2 * n - 1, 99.0 + n * 0.01)  # the last real frame, not a forged one
+        put(session, "future", 1000, 100.0 + 1 / 30.0)  # a lockstep world's next stop: one frame period ahead
+        assert sub.frame_after(frame.stamp, timeout=20).seq == 1000
+        put(session, "future", 1001, 100.0 + 2 / 30.0)  # two periods ahead
+        put(session, "future", 1002, 100.0 + 3600.0)  # an hour ahead
+        wait_until(lambda: sub.received == 2 * n + 3)
+        assert sub.rejected == {"future": n + 2} and sub.latest().seq == 1000
+        with pytest.raises(FrameTimeout, match=rf"{n + 2} rejected \(future\)"):
+            sub.frame_after(100.0 + 1 / 30.0, timeout=0.3)
+    logged = [r.getMessage() for r in caplog.records if "rejected frame" in r.getMessage()]
+    assert len(logged) == 1 and image_key(ROBOT, "future") in logged[0] and "frame period" in logged[0]
 
-    with CameraSubscriber(session, ROBOT, "future", clock=Clock()) as sub:
-        put(session, "future", 1, 100.0 + 3600.0)  # an hour ahead of the robot's clock
-        with pytest.raises(FrameTimeout):
-            sub.frame_after(99.0, timeout=0.5)
-        assert sub.rejected["future"] == 1
-        put(session, "future", 2, 100.5)  # within FUTURE_SLACK of the latest tick
-        assert sub.frame_after(99.0, timeout=20).seq == 2
+
+def test_a_subscriber_with_a_clock_needs_the_camera_info(session):
+    with robot_clock(session, 100.0) as clock, pytest.raises(ValueError, match="info"):
+        CameraSubscriber(session, ROBOT, "noinfo", clock=clock)
+
+
+def test_the_learners_camera_rejects_frames_that_differ_from_the_robot_config(session, caplog):
+    """Old code: `RobotClient.camera` gave its subscriber no info, so on a free-running robot (an on-demand
+    subscription) forged 2x2 frames were returned as the newest. Now each frame is checked against the robot
+    config's camera; mismatches are counted, and one warning line names the camera."""
+    robot = RobotConfig(name=ROBOT, cameras={"eye": CameraConfig(width=W, height=H)})
+    caplog.set_level(logging.WARNING, logger="drivers.camera")
+    forged = 997
+    with (
+        robot_clock(session, 100.0) as clock,
+        can.Bus(interface="virtual", channel=f"cam-{id(session)}") as bus,
+        RobotClient(robot, session=session, bus=bus, clock=clock) as client,
+        CameraPublisher(session, ROBOT, "eye", robot.cameras["eye"]) as real,
+    ):
+        sub = client.camera("eye")
+        assert sub.on_demand and sub.expected == CameraInfo.from_config(robot.cameras["eye"])
+        forger = session.declare_publisher(image_key(ROBOT, "eye"))
+
+        def forge() -> None:  # once the learner subscribes: a burst of forged frames, then the camera's own
+            wait_until(lambda: forger.matching_status.matching and real.subscribed)
+            for i in range(forged):
+                forger.put(encode_frame(i + 1, 99.5, np.zeros((2, 2, 3), np.uint8)))
+            real.publish(pattern(7, W, H), 99.9)
+
+        thread = threading.Thread(target=forge)
+        thread.start()
+        try:
+            frame = sub.frame_after(99.0, timeout=20)
+        finally:
+            thread.join()
+            forger.undeclare()
+        assert (frame.width, frame.height, frame.stamp) == (W, H, 99.9)
+        np.testing.assert_array_equal(frame.image, pattern(7, W, H))
+        assert 0 < sub.rejected["size"] == sub.received - 1 and set(sub.rejected) == {"size"}
+    logged = [r.getMessage() for r in caplog.records if "rejected frame" in r.getMessage()]
+    assert len(logged) == 1 and image_key(ROBOT, "eye") in logged[0] and "2x2" in logged[0]
 
 
 def test_the_first_info_answer_becomes_what_frames_are_checked_against(session, proc):

@@ -338,7 +338,7 @@ def malformed(address, channels):
             lambda c, n: raw(address, bytes([c]) + bytes(n)),
             st.sampled_from(list(p.COMMANDS)),
             st.integers(0, 7),
-        ).filter(lambda m: len(m.data) != p.COMMANDS[p.Cmd(m.data[0])].request.length),
+        ).filter(lambda m: len(m.data) not in (p.COMMANDS[p.Cmd(m.data[0])].request.length, p.COMMAND_LENGTH)),
     ]
     if missing:
         frames.append(st.builds(lambda c: raw(address, [0x80 * missing[0] | c]), st.sampled_from(list(p.COMMANDS))))
@@ -606,6 +606,21 @@ def test_a_joint_measured_past_its_limit_by_more_than_the_margin_faults_and_stop
     assert any(s.faults(0) & p.Fault.OVERTRAVEL for s in statuses)  # the host is told at once
     c.send(p.Cmd.SET_CONTROL_MODE, 0, mode=p.ControlMode.FORCE_IDLE)
     assert c.card.status().faults(0) == 0
+
+
+def test_a_joint_that_coasts_past_its_limit_after_a_switch_to_idle_faults():
+    """Old code (issue 25): over-travel was checked only on driven axes; a fuzzed switch to IDLE mid-move let
+    the simulated arm coast 5.9 deg past its limit with no fault."""
+    c = Card(two_joints(overtravel=2.0))
+    c.send(p.Cmd.SET_CONTROL_MODE, 0, mode=p.ControlMode.IDLE)
+    c.backends[0].position = 58.0  # within the limit: idle and quiet
+    c.run(0.1)
+    assert not c.card.guards["overtravel"] and c.card.status().mode0 == p.ControlMode.IDLE
+    c.backends[0].position = 65.9  # coasting: 5.9 deg past the 60 deg limit, no set point behind it
+    c.run(0.1)
+    assert c.card.guards["overtravel"] == 1
+    st = c.card.status()
+    assert st.faults(0) == p.Fault.OVERTRAVEL and st.mode0 == p.ControlMode.HW_FAULT
 
 
 def test_a_joint_within_the_margin_does_not_fault():

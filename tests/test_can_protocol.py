@@ -150,7 +150,9 @@ def frame(ident: int, data: bytes, **kw) -> can.Message:
         (frame(0x001, bytes([99])), "unknown_command"),
         (frame(0x001, bytes([0x80 | 2])), "deprecated_command"),
         (frame(0x001, bytes([27, 1, 2])), "bad_length"),  # POSITION_MOVE wants 7 bytes
-        (frame(0x001, bytes([46, 0])), "bad_length"),  # STOP_TRAJECTORY wants 1
+        (frame(0x001, bytes([46, 0])), "bad_length"),  # STOP_TRAJECTORY wants 1 (or 7, zero-padded)
+        (frame(0x001, bytes([9, 1, 0, 0, 0, 0, 0, 0])), "bad_length"),  # padded past the longest command
+        (frame(0x001, bytes([9, 1, 0, 0, 0, 0, 1])), "bad_padding"),
         (frame(0x201, bytes([7])), "bad_class"),
         (frame(0x001, bytes([7]), ext=True), "extended_id"),
         (frame(0x001, b"", is_remote_frame=True, dlc=1), "remote_frame"),
@@ -160,6 +162,27 @@ def test_malformed_requests_raise_protocol_error_with_kind(msg, kind):
     with pytest.raises(p.ProtocolError) as e:
         p.decode_request(msg)
     assert e.value.kind == kind
+
+
+@given(st.sampled_from(list(p.Cmd)), st.integers(0, 1), st.data())
+def test_a_command_zero_padded_to_the_longest_commands_length_decodes_as_the_short_one(cmd, joint, data):
+    layout = p.COMMANDS[cmd].request
+    short = p.encode_request(5, cmd, joint, **data.draw(layout_values(layout)))
+    padded = frame(short.arbitration_id, bytes(short.data).ljust(p.COMMAND_LENGTH, b"\0"))
+    got, want = p.decode_request(padded), p.decode_request(short)
+    assert (got.cmd, got.joint, got.values) == (want.cmd, want.joint, want.values)
+    assert got.padded == (layout.length < p.COMMAND_LENGTH)
+    assert not want.padded
+    if layout.length < p.COMMAND_LENGTH:
+        with pytest.raises(p.ProtocolError) as e:
+            p.decode_request(frame(short.arbitration_id, bytes(short.data).ljust(p.COMMAND_LENGTH, b"\1")))
+        assert e.value.kind == "bad_padding"
+    reply = p.COMMANDS[cmd].reply
+    if reply is not None and reply.length < 7:  # a host holds replies to their length, not the DBC's 7
+        ours = p.encode_reply(5, cmd, joint, **data.draw(layout_values(reply)))
+        with pytest.raises(p.ProtocolError) as e:
+            p.decode_reply(frame(ours.arbitration_id, bytes(ours.data).ljust(7, b"\0")))
+        assert e.value.kind == "bad_length"
 
 
 def test_reply_of_a_command_without_reply_is_malformed():
@@ -179,7 +202,7 @@ def test_encoding_checks_fields_and_ranges():
 
 
 KINDS = {
-    "bad_class", "bad_fields", "bad_id", "bad_joint", "bad_length", "bad_value", "deprecated_command",
+    "bad_class", "bad_fields", "bad_id", "bad_joint", "bad_length", "bad_padding", "bad_value", "deprecated_command",
     "error_frame", "extended_id", "no_reply", "remote_frame", "unexpected_reply", "unknown_command",
 }  # fmt: skip
 REENCODE = {
@@ -194,7 +217,8 @@ REENCODE = {
 @given(st.integers(0, 0x7FF), st.binary(max_size=8), st.booleans())
 def test_every_frame_is_decoded_exactly_or_rejected_with_a_kind(ident, data, ext):
     """Fuzz: a decoder either rejects a frame with a ProtocolError of a known kind (the counter key a
-    card or host increments), or accepts it and the encoder makes the same bytes of what it read."""
+    card or host increments), or accepts it and the encoder makes the same bytes of what it read (a padded
+    command: up to the zero padding)."""
     msg = frame(ident, data, ext=ext)
     for decode, encode in REENCODE.items():
         try:
@@ -203,7 +227,8 @@ def test_every_frame_is_decoded_exactly_or_rejected_with_a_kind(ident, data, ext
             assert e.kind in KINDS, e
             continue
         again = encode(value)
-        assert bytes(again.data) == data and not ext
+        pad = p.COMMAND_LENGTH if getattr(value, "padded", False) else 0
+        assert bytes(again.data).ljust(pad, b"\0") == data and not ext
         if decode is not p.decode_discovery:  # a discovery request may name any destination
             assert again.arbitration_id == ident
 

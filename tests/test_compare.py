@@ -283,3 +283,16 @@ def test_a_seed_without_a_value_at_the_budget_is_left_out_of_the_pairs(tmp_path)
     assert t["threshold_mean"] == pytest.approx(3.0)
     # active's mean curve [9, 7/3, 1] crosses 3 between 0 and 10 samples: 10 * (9 - 3) / (9 - 7/3)
     assert t["samples_to_threshold_mean"]["active"]["curve"] == pytest.approx(10 * 6 / (9 - 7 / 3))
+
+
+@pytest.mark.slow  # two arm runs and the report: about a minute
+def test_a_comparison_with_an_arm_of_unscored_inverse_steps_writes_its_report(tmp_path):
+    # Active goal babbling's bootstrap steps are scored but have no inverse error e_u: the report's confidence
+    # curves leave them out instead of failing at the end of the comparison.
+    exp = ROOT / "configs/experiments/arm7_passive.yaml"
+    arms = parse_arms(f"passive,{ROOT / 'configs/experiments/arm7_confsm_goal.yaml'}", exp)
+    log = []
+    extra = [*TINY, "tasks.reach.evaluation.workspace_targets=10"]
+    compare(exp, arms, [0], tmp_path / "out", InProcessRunner(), jobs=1, extra=extra, progress=log.append)
+    assert sum("ran" in x for x in log) == 2
+    assert (tmp_path / "out" / "report" / "fig9_confidence_activeness.png").stat().st_size > 5000

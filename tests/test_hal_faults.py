@@ -27,6 +27,7 @@ import numpy as np
 import pytest
 from can_contract import CONTRACT_JOINTS, WAIT, fresh_encoders
 
+from confsm.run.store import comparable_rows
 from drivers.can import protocol as p
 from drivers.can.card import cards_for
 from drivers.can.fault_bus import FaultBus
@@ -401,7 +402,7 @@ def _nothing_wrong_stored(rows: list[dict]) -> None:
 
 def test_embedded_james_run_completes_at_2_percent_loss_and_stores_no_unconfirmed_step_as_valid(tmp_path):
     """`confsm run` with the robot's bus behind `faulty` (2 % of every frame either side sends lost; the
-    simulator free-running: the lockstep frame barrier assumes a lossless bus)."""
+    simulator free-running: lockstep has its own test below)."""
     p, rows = _embedded_run(
         tmp_path / "run",
         [*EMBEDDED, *LOSSY_BUS, "robot.can.bus.drop=0.02", "robot.can.bus.seed=1"],
@@ -416,6 +417,27 @@ def test_embedded_james_run_completes_at_2_percent_loss_and_stores_no_unconfirme
         f"embedded 2% loss: {sum(r['valid'] for r in rows)} of {len(rows)} steps valid, "
         f"{p.stderr.count('not confirmed (stored invalid)')} moves not confirmed"
     )
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_embedded_james_run_in_lockstep_at_2_percent_loss_completes_and_one_fault_seed_gives_one_run(tmp_path):
+    """Old code (issue 25): the world waited for frames the bus had lost (a host counted a frame as sent before
+    its bus dropped it) and the run stopped with StaleEncoders or ClockTimeout, 0 samples stored. Now both
+    sides count what the wire carried and a lost reply costs one retry: the run completes in lockstep, and the
+    same fault seed stores the same samples."""
+    sets = [*EMBEDDED[:-1], "robot.sim.sync=lockstep", "tasks.reach.evaluation.kind=[]", *LOSSY_BUS]
+    sets += ["robot.can.bus.drop=0.02", "robot.can.bus.seed=3"]
+    stores = []
+    for n in range(2):
+        p, rows = _embedded_run(tmp_path / f"run{n}", sets)
+        assert p.returncode == 0, p.stderr[-3000:]
+        assert len(rows) == 10 and any(r["valid"] for r in rows)
+        _nothing_wrong_stored(rows)
+        stores.append(comparable_rows(tmp_path / f"run{n}" / "samples.sqlite"))
+    assert stores[0] == stores[1]
+    valid = sum(r["valid"] for r in rows)
+    print(f"embedded 2% loss (lockstep): completed twice, {valid} of {len(rows)} steps valid, the same samples")
 
 
 def test_embedded_james_run_at_20_percent_loss_completes_with_unconfirmed_steps_invalid_or_stops_in_one_line(tmp_path):
@@ -467,3 +489,43 @@ def test_embedded_james_run_with_10_percent_of_camera_frames_dropped_completes_a
         f"camera 10% drop ({sync}): {dropped} of {frames} frames dropped, "
         f"{sum(r['valid'] for r in rows)} of {len(rows)} steps valid"
     )
+
+
+# ---------------------------------------------------------------- issue 25 point 2: one commander per part
+
+
+def test_an_address_conflict_clears_once_the_forged_broadcasts_stop():
+    """A second sender of board 2's POSITION broadcasts, for a while: the API refuses board 2 during it and
+    serves it again within a bounded robot time after it stops (the old code refused it until re-opened)."""
+    channel = new_channel()
+    real, forger = Rack(channel), Rack(channel, joints=[FAST[2]])
+    bus = can.Bus(interface="virtual", channel=channel)
+    try:
+        with host(bus) as mc:
+            deadline = mc.clock.now() + WAIT
+            with pytest.raises(AddressConflict):  # noqa: PT012
+                while mc.clock.now() < deadline:
+                    mc.encoders()
+                    mc.clock.sleep_until(mc.clock.now() + 0.02)
+            with pytest.raises(AddressConflict):
+                mc.position_move([0.0, 0.0, 1.0])
+            forger.close()
+            stopped = mc.clock.now()
+            while True:
+                try:
+                    mc.encoders()
+                    break
+                except AddressConflict:
+                    # One window with forged frames in it, one clean one: bounded, whatever the load.
+                    assert mc.clock.now() < stopped + WAIT, "the address conflict never cleared"
+                    mc.clock.sleep_until(mc.clock.now() + 0.02)
+            seen = mc.address_conflicts[2]
+            assert seen >= 1
+            mc.set_control_mode("position")
+            mc.position_move([0.0, 0.0, 1.0])
+            mc.wait_motion_done(timeout=WAIT)
+            assert real.truth(2) == pytest.approx(1.0, abs=FAST[2].tolerance)
+            assert mc.address_conflicts[2] == seen  # no new conflict once the forger is gone
+    finally:
+        bus.shutdown()
+        real.close()

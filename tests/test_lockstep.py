@@ -118,6 +118,80 @@ def _as_participant(clock: Clock, fn) -> None:
         fn()
 
 
+# ---------------------------------------------------------------- a lossy bus (issue 25)
+
+
+@pytest.fixture
+def lossy_world(monkeypatch):
+    """A lockstep James whose bus is `faulty` on what it sends (no loss until `lose_next`): (bridge, session, the
+    bus config for the host, without its `apply_to`)."""
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    bus = {"interface": "faulty", "wrapped": {"interface": "local", "channel": free_zenoh_channel("lossy")}}
+    sets = ["sim.sync=lockstep", f"sim.epoch={EPOCH}", f"can.bus={ {**bus, 'apply_to': 'send'} }"]
+    robot = load_robot(JAMES_ROBOT, sets)
+    session = open_session(ZenohConfig(listen=[free_tcp_endpoint()], connect=[]))
+    bridge = SimBridge(robot, session=session).start()
+    try:
+        yield bridge, session, bus
+    finally:
+        bridge.stop()
+        session.close()
+
+
+def lose_next(bus) -> None:
+    """The next frame `bus` (a FaultBus) sends or receives, as its `apply_to` says, is lost; then none."""
+    (faults,) = bus._faults.values()
+    apply = faults.apply
+
+    def once(msg, now):
+        faults.apply = apply
+        faults.counts.frames += 1
+        faults.counts.dropped += 1
+        return []
+
+    faults.apply = once
+
+
+@pytest.mark.parametrize("side", ["host", "world"])
+def test_a_query_or_reply_the_bus_loses_costs_one_retry_of_robot_time_and_the_world_goes_on(lossy_world, side):
+    """Old code: a query the host's bus lost was counted as sent, so the world waited for it for good (the
+    query then raised ReplyTimeout); a reply the world's bus lost held the world for a share of the reply
+    timeout in wall time. Now the world goes on, and the lost frame costs one `retry_after` of robot time."""
+    bridge, session, bus = lossy_world
+    host = make_bus({**bus, "apply_to": "send"})
+    try:
+        with Clock(session, "james", first_timeout=WAIT) as clock:
+            joints = bridge.cfg.can.parts["right_arm"].joints
+            with MotionControl("right_arm", joints, host, clock=clock, reply_timeout=10.0) as mc:
+                t0 = clock.now()
+                lose_next(host if side == "host" else bridge.bus)
+                assert len(mc.control_modes()) == 4
+                assert mc.retried == {"GET_CONTROL_MODE": 1}
+                assert clock.now() - t0 == pytest.approx(mc.retry_after, abs=1.5e-3)
+                assert clock.wait(0.1, timeout=WAIT) == pytest.approx(clock.now())  # and on it goes
+                assert clock.barrier_timeouts == 0
+    finally:
+        host.shutdown()
+
+
+def test_a_broadcast_the_hosts_bus_loses_on_arrival_costs_no_barrier_timeout(lossy_world):
+    """Old code: the tick barrier waited for a POSITION broadcast the host's bus had dropped on arrival, a
+    second of wall time each (`barrier_timeouts`). Now a frame lost on its way in counts as received."""
+    bridge, session, bus = lossy_world
+    host = make_bus({**bus, "apply_to": "recv"})
+    try:
+        with Clock(session, "james", first_timeout=WAIT) as clock:
+            joints = bridge.cfg.can.parts["right_arm"].joints
+            with MotionControl("right_arm", joints, host, clock=clock) as mc:
+                mc.encoders()
+                lose_next(host)  # the world holds: the next frame is a broadcast of the advance below
+                clock.wait(0.1, timeout=WAIT)
+                assert host.stats.recv.dropped == 1 and clock.barrier_timeouts == 0
+                mc.encoders()  # fresh: the broadcasts after the lost one arrived
+    finally:
+        host.shutdown()
+
+
 # ---------------------------------------------------------------- same seed, same run
 
 

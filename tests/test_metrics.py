@@ -314,8 +314,8 @@ def test_summary_names_the_last_reaching_error_coverage_s_space_share_and_figure
     (tmp_path / "fig5_s_space.png").write_bytes(b"")
     lines = summary_lines(cfg, tmp_path)
     assert lines == [
-        "confsm: reach: held-out reaching error 1.25 px at 30 samples, coverage 0.50 of the reachable cells, "
-        "S-space share 0.30 of 60 steps",
+        "confsm: reach: held-out reaching error 1.25 px at 30 samples, reachable coverage 0.50, "
+        "S-space share of the run 0.30 (60 steps)",
         f"confsm: figures in {tmp_path}: fig5_s_space.png",
     ]
     assert summary_lines(cfg, tmp_path / "missing") == []  # a run that never started says nothing

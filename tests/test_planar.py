@@ -46,3 +46,32 @@ def test_arm7_experiment_config_matches_the_benchmark():
     assert cfg.planar.links == pytest.approx(ref.links)
     assert cfg.planar.joint_min == ref.joint_min and cfg.planar.observe == "hand"
     assert cfg.steps_per_epoch * cfg.epochs == 2000
+
+
+def test_arm10_config_is_the_second_arm():
+    cfg = load_experiment("configs/experiments/arm10_confsm_goal.yaml")
+    assert cfg.planar.links == pytest.approx(geometric_links(10, 1.5))
+    assert cfg.planar.joint_max == [45.0] * 10 and cfg.tasks["reach"].motor_dim == 10
+    arm = PlanarArm(cfg.planar)
+    hands = arm.hand(np.random.default_rng(0).uniform(-45, 45, (20_000, 10)))
+    task = cfg.tasks["reach"]
+    assert np.all(hands >= task.state_low) and np.all(hands <= task.state_high)  # the goal box holds the workspace
+
+
+def test_an_evaluation_leaves_the_training_stream_and_the_pose_alone():
+    def run(evaluate: bool) -> list[np.ndarray]:
+        arm = PlanarArm(redundant_arm_config(noise=0.02), seed=5)
+        seen = [arm.step(np.full(7, 3.0)).s_next]
+        if evaluate:
+            with arm.evaluation(seed=1):
+                arm.move_to(np.full(7, -40.0))
+                noisy = [arm.observe() for _ in range(3)]
+            with arm.evaluation(seed=1, noisy=False):
+                assert np.allclose(arm.observe(), arm.hand(arm.joint_positions()))
+            with arm.evaluation(seed=1):
+                arm.move_to(np.full(7, -40.0))
+                assert np.allclose(noisy[0], arm.observe())  # its own stream, seeded
+        seen.append(arm.step(np.full(7, 3.0)).s_next)
+        return seen
+
+    assert np.array_equal(run(False), run(True))

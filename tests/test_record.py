@@ -32,7 +32,11 @@ JAMES = ROOT / "configs" / "robots" / "james.yaml"
 
 
 def read_all(path: Path) -> dict[str, list]:
+    """topic -> [(schema name, message, decoded JSON)], every message checked against its channel's schema."""
+    import jsonschema
+
     topics: dict[str, list] = {}
+    validators: dict[int, jsonschema.protocols.Validator] = {}
     with open(path, "rb") as f:
         reader = make_reader(f)
         last = 0
@@ -40,9 +44,41 @@ def read_all(path: Path) -> dict[str, list]:
             assert message.log_time >= last
             last = message.log_time
             assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
-            json.loads(schema.data)
-            topics.setdefault(channel.topic, []).append((schema.name, message, json.loads(message.data)))
+            msg = json.loads(message.data)
+            if schema.id not in validators:
+                js = json.loads(schema.data)
+                validators[schema.id] = jsonschema.validators.validator_for(js)(js)
+            validators[schema.id].validate(msg)
+            topics.setdefault(channel.topic, []).append((schema.name, message, msg))
     return topics
+
+
+def official(schema: str, msg: dict):
+    """The message as foxglove-sdk's own type of that schema: a field Foxglove does not know fails here."""
+    fm = pytest.importorskip("foxglove.messages")
+
+    def ts(d):
+        return fm.Timestamp(sec=d["sec"], nsec=d["nsec"])
+
+    if schema == "foxglove.JointStates":
+        return fm.JointStates(timestamp=ts(msg["timestamp"]), joints=[fm.JointState(**j) for j in msg["joints"]])
+    if schema == "foxglove.CameraCalibration":
+        return fm.CameraCalibration(**(msg | {"timestamp": ts(msg["timestamp"])}))
+    assert schema == "foxglove.ImageAnnotations"
+    circles = [
+        fm.CircleAnnotation(
+            **c
+            | {
+                "timestamp": ts(c["timestamp"]),
+                "position": fm.Point2(**c["position"]),
+                "fill_color": fm.Color(**c["fill_color"]),
+                "outline_color": fm.Color(**c["outline_color"]),
+            }
+        )
+        for c in msg["circles"]
+    ]
+    meta = [fm.KeyValuePair(**kv) for kv in msg["metadata"]]
+    return fm.ImageAnnotations(timestamp=ts(msg["timestamp"]), circles=circles, points=[], texts=[], metadata=meta)
 
 
 def test_a_simulated_james_recorded_for_two_seconds_reads_back(tmp_path, tmp_path_factory):
@@ -52,16 +88,31 @@ def test_a_simulated_james_recorded_for_two_seconds_reads_back(tmp_path, tmp_pat
     assert bridge.error is None
     topics = read_all(out)
     cam = "/james/cam/eye/image"
-    for topic in (cam, "/james/cam/eye/marker", "/james/clock", "/james/can", "/james/joints"):
+    marker, calib = "/james/cam/eye/marker", "/james/cam/eye/calibration"
+    for topic in (cam, marker, calib, "/james/clock", "/james/can", "/james/joints"):
         assert topic in topics, f"{topic} missing: {sorted(topics)}"
         assert len(topics[topic]) == counts[topic] > 0
     schema, msg, img = topics[cam][0]
     assert schema == "foxglove.RawImage" and img["encoding"] == "rgb8" and img["frame_id"] == "eye"
     assert len(base64.b64decode(img["data"])) == img["height"] * img["step"] == 240 * 320 * 3
     assert msg.log_time == img["timestamp"]["sec"] * 10**9 + img["timestamp"]["nsec"]
-    assert any(m[2]["found"] for m in topics["/james/cam/eye/marker"])  # the green hand is in view
-    joints = {n for _, _, m in topics["/james/joints"] for n in m["name"]}
-    assert {"r_shoulder_pitch", "r_shoulder_yaw"} <= joints
+    # one of each per frame (but for the frame whose callback was running as the file closed)
+    assert len(topics[cam]) - 1 <= len(topics[marker]) <= len(topics[calib]) <= len(topics[cam])
+    found = [m for s, _, m in topics[marker] if s == "foxglove.ImageAnnotations" and m["circles"]]
+    assert found, "the green hand is in view"
+    circle = found[0]["circles"][0]
+    assert 0 < circle["position"]["x"] < 320 and 0 < circle["position"]["y"] < 240 and circle["diameter"] > 2
+    assert {"key": "found", "value": "true"} in found[0]["metadata"]
+    s, _, k = topics[calib][0]
+    assert s == "foxglove.CameraCalibration" and k["K"][0] == 220.0 and (k["width"], k["height"]) == (320, 240)
+    s, _, j = topics["/james/joints"][0]
+    assert s == "foxglove.JointStates"
+    joints = {jt["name"]: jt["position"] for _, _, m in topics["/james/joints"] for jt in m["joints"]}
+    assert {"r_shoulder_pitch", "r_shoulder_yaw"} <= set(joints)
+    assert joints["r_shoulder_pitch"] == pytest.approx(np.radians(-30.0), abs=0.01)  # at rest, in rad
+    for topic in (marker, calib, "/james/joints"):
+        schema, _, m = topics[topic][-1]
+        official(schema, m)
     assert {m[2]["id"] >> 8 for m in topics["/james/can"]} >= {p.MsgClass.PERIODIC_MC}  # POSITION broadcasts
     # robot time: every stamp is at or after the simulator's epoch
     assert min(m[1].log_time for m in topics["/james/can"]) >= round(bridge.epoch * 1e9) - 10**6
@@ -153,3 +204,29 @@ def test_a_run_with_record_and_view_writes_its_steps(tmp_path):
     assert [m[2]["step"] for m in steps] == [0, 1, 2, 3]
     assert {m[2]["mode"] for m in steps} <= {"U", "S"} and all(m[0] == "confsm.LearnerStep" for m in steps)
     assert rrd.read_bytes()[:4] == RRD_MAGIC
+
+
+@pytest.mark.slow
+def test_a_james_run_recording_carries_the_frames_the_learner_used_with_their_detections(tmp_path):
+    """`confsm run james_active --record`: in lockstep the world renders only the frames a learner waits for, so
+    the recording's frames are the learner's, and each step's state is the marker found in one of them."""
+    import subprocess
+    import sys
+
+    mcap_path = tmp_path / "run.mcap"
+    args = ["run", str(ROOT / "configs/experiments/james_active.yaml"), "--out", str(tmp_path / "run")]
+    args += ["--set", "epochs=1", "--set", "steps_per_epoch=4", "--set", "iterations=5"]
+    args += ["--set", "tasks.reach.evaluation.targets=1", "--set", "tasks.reach.evaluation.steps=1"]
+    args += ["--record", str(mcap_path)]
+    done = subprocess.run([sys.executable, "-m", "confsm.cli", *args], capture_output=True, text=True, timeout=280)
+    assert done.returncode == 0, done.stderr
+    topics = read_all(mcap_path)
+    images, markers = topics["/james/cam/eye/image"], topics["/james/cam/eye/marker"]
+    assert len(images) - 1 <= len(markers) <= len(topics["/james/cam/eye/calibration"]) <= len(images)
+    steps = [m for _, _, m in topics["/learner/reach/step"]]
+    assert [m["step"] for m in steps] == [0, 1, 2, 3]
+    # no more frames than the learner asked for: one per step, its first state, the evaluations' few
+    assert len(steps) + 1 <= len(images) <= len(steps) + 1 + 2 * 2 * 3
+    seen = [(c["position"]["x"] - 0.5, c["position"]["y"] - 0.5) for _, _, m in markers for c in m["circles"]]
+    for m in steps:  # each state the learner stored is a detection in a recorded frame
+        assert any(abs(x - m["s_next"][0]) < 1e-6 and abs(y - m["s_next"][1]) < 1e-6 for x, y in seen), m["s_next"]

@@ -1,5 +1,6 @@
 """`confsm report`: figures and report.md from real (tiny) runs; Fig. 9's replayed confidence matches the run's."""
 
+import shutil
 from pathlib import Path
 
 import matplotlib.image
@@ -11,10 +12,17 @@ from confsm.config import load_experiment
 from confsm.envs.planar import make_planar_envs
 from confsm.evaluation.heldout import build_heldouts
 from confsm.evaluation.metrics import make_evaluators
-from confsm.evaluation.report import Run, confidence_activeness_figure, heldout_figure, views, write_report
+from confsm.evaluation.report import (
+    FIG9_LABELS,
+    Run,
+    confidence_activeness_figure,
+    heldout_figure,
+    views,
+    write_report,
+)
 from confsm.evaluation.report import main as report_main
 from confsm.run.experiment import run_experiment
-from confsm.run.figures import map_axes, maps_figure
+from confsm.run.figures import confidence_figure, map_axes, maps_figure, write_run_figures
 from confsm.run.folder import read_confidence
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -130,22 +138,57 @@ def test_fig5_maps_have_the_state_box_in_pixels(planar_runs):
     assert map_axes(joints) == ([-1, 1, -2, 2], "lower", "a (deg)", "b (deg)")  # angles up
 
 
-def test_heldout_panels_have_units(planar_runs):
-    fig = heldout_figure([Run(planar_runs["active"]), Run(planar_runs["passive"])], "reach")
+def test_heldout_panels_have_units_and_name_the_arms(planar_runs):
+    fig = heldout_figure([Run(planar_runs["active"], "active"), Run(planar_runs["passive"], "passive")], "reach")
     labels = {ax.get_title(): ax.get_ylabel() for ax in fig.axes}
     assert labels["held-out reaching error"] == labels["held-out prediction error"] == "mean error (px)"
     assert labels["reaching success rate"] == "share of trials"
-    assert labels["coverage (reachable cells visited)"] == "share of cells"
-
-
-def test_fig9_legend_covers_no_panel(planar_runs):
-    fig = confidence_activeness_figure([Run(planar_runs["active"]), Run(planar_runs["passive"])])
-    fig.canvas.draw()
+    assert labels["reachable coverage"] == "share of reachable cells\nwith a sample"
+    assert labels["reachable confidence coverage"] == "share of reachable cells\nwith C > 0.5"
     (legend,) = fig.legends
+    assert [t.get_text() for t in legend.get_texts()] == ["active", "passive"]
+
+
+def _inside(fig, artist) -> bool:
+    fig.canvas.draw()
+    box, page = artist.get_window_extent(), fig.bbox
+    return page.x0 <= box.x0 and box.x1 <= page.x1 and page.y0 <= box.y0 and box.y1 <= page.y1
+
+
+@pytest.mark.parametrize("arms", [["active"], ["active", "passive"]])
+def test_fig9_legend_fits_the_figure_and_covers_no_panel(planar_runs, arms):
+    runs = [Run(planar_runs[a], a) for a in arms]
+    fig = confidence_activeness_figure(runs)
+    (legend,) = fig.legends
+    assert _inside(fig, legend)  # not clipped at either edge
     assert all(ax.get_legend() is None for ax in fig.axes)
     box = legend.get_window_extent()
     shown = [t.get_text() for t in legend.get_texts()]
-    rate = "activeness rate (S-space share of the last K steps)"
-    assert shown == ["confidence (global C)", "C of the visited cell", rate]  # once each, for every panel
+    assert shown == list(FIG9_LABELS.values())  # once each, for every panel
     for ax in fig.axes:
         assert not box.overlaps(ax.get_window_extent()), ax.get_title()
+    assert fig.axes[0].get_ylabel() == "confidence, activeness rate"
+    titles = [ax.get_title() for ax in fig.axes]
+    assert titles == (["reach (K = 12)"] if len(arms) == 1 else [f"reach, {a} (K = 12)" for a in arms])
+
+
+def test_a_run_draws_its_heldout_curves_and_its_legends_name_no_run(planar_runs, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(planar_runs["active"], run)
+    for f in run.glob("*.png"):
+        f.unlink()
+    names = {p.name for p in write_run_figures(run)}
+    assert {"heldout_reach.png", "confidence.png", "fig5_s_space.png"} <= names
+    _png(run / "heldout_reach.png")
+    cfg, metrics = Run(run).cfg, Run(run).metrics
+    fig = heldout_figure([Run(run)], "reach")
+    assert not fig.legends and all(ax.get_legend() is None for ax in fig.axes)  # one run: nothing to tell apart
+    x, y = Run(run).series("reach", "heldout_reach_error")
+    assert list(x) == [m["tasks"]["reach"]["samples"] for m in metrics]  # every epoch: evaluation.every = 1
+    conf = confidence_figure([(None, metrics, "reach")])
+    texts = [t.get_text() for ax in conf.axes for t in ax.get_legend().get_texts()]
+    assert texts and not any(cfg["name"] in t for t in texts)
+    two = confidence_figure([("active", metrics, "reach"), ("passive", Run(planar_runs["passive"]).metrics, "reach")])
+    (legend,) = two.legends
+    assert [t.get_text() for t in legend.get_texts()][-2:] == ["active", "passive"]
+    assert _inside(two, legend)

@@ -5,6 +5,7 @@ took it. Waits are bounded wall timeouts; nothing asserts a duration."""
 
 from __future__ import annotations
 
+import signal
 import time
 import uuid
 from pathlib import Path
@@ -119,6 +120,30 @@ def test_a_waiting_learner_goes_on_with_a_new_simulator(tmp_path):
     stored = rows(out / "samples.sqlite")
     assert [(e, s) for e, s, _ in stored] == [(e, s) for e in range(1, 5) for s in range(6)]
     assert len({r[2] for r in stored}) == 2
+
+
+@pytest.mark.slow
+def test_a_learner_stopped_past_its_lease_says_so_in_one_line_and_exits_resumable(tmp_path):
+    """Old code (issue 25): a learner stopped (SIGSTOP) longer than its Zenoh lease is dropped by the simulator,
+    then said "robot james lost: james/alive/sim vanished" although the simulator was up. Now the line says
+    that this learner was stopped, and the run exits resumable."""
+    robot = [*robot_sets(tmp_path), "zenoh.lease_ms=1000"]  # dropped after 1 s without a word from it
+    out = tmp_path / "run"
+    sim = start_sim(robot)
+    try:
+        learner = confsm("learn", str(JAMES), "--out", str(out), *SMALL, *[f"--set=robot.{o}" for o in robot])
+        wait_rows(out / "samples.sqlite", 2, learner)
+        learner.proc.send_signal(signal.SIGSTOP)
+        time.sleep(4.0)  # four leases: the simulator drops it
+        learner.proc.send_signal(signal.SIGCONT)
+        _, line = learner.wait_for("confsm: robot james lost:", timeout=60)
+        assert "this learner was stopped for" in line and "the robot may still be up" in line, line
+        assert "--resume" in line
+        assert learner.finish(60) == EXIT_ROBOT_LOST
+        assert not any("Traceback" in x for x in learner.seen), learner.seen[-40:]
+        assert sim.proc.poll() is None  # the simulator was up all along
+    finally:
+        sim.kill()
 
 
 def test_the_watch_cancels_the_waits_in_the_time_of_a_robot_that_vanished(session, zenoh_endpoint):

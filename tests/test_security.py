@@ -12,6 +12,7 @@ from __future__ import annotations
 import datetime
 import ipaddress
 import json
+import logging
 import subprocess
 import sys
 import time
@@ -32,11 +33,11 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID  # noqa: E402
 from confsm.compose import learner_zenoh  # noqa: E402
 from drivers.camera import image_key, info_key  # noqa: E402
 from drivers.can.bus import make_bus  # noqa: E402
-from drivers.can.zenoh_bus import frames_key  # noqa: E402
+from drivers.can.zenoh_bus import frames_key, rendezvous_port  # noqa: E402
 from drivers.clock import clock_key  # noqa: E402
 from drivers.config import ConfigError  # noqa: E402
 from drivers.liveliness import alive_key  # noqa: E402
-from drivers.robot import load_robot  # noqa: E402
+from drivers.robot import load_robot, unsecured_line  # noqa: E402
 from drivers.security import Security, load_security  # noqa: E402
 from drivers.zenoh_session import ZenohConfig, free_tcp_endpoint, open_session, to_zenoh_config  # noqa: E402
 
@@ -621,3 +622,69 @@ def test_a_router_with_the_robot_security_routes_the_authorised_and_refuses_the_
         for s in sessions:
             s.close()
         stop_process(proc)
+
+
+# ---------------------------------------------------------------- an unsecured robot says so (issue 25 point 2)
+
+
+def test_an_unsecured_robot_config_names_what_reaches_it(site):
+    plain = write_robot(site, "open", None, zenoh_cfg={"listen": ["tcp/127.0.0.1:7999"]}, bus={"interface": "local"})
+    line = unsecured_line(load_robot(plain))
+    assert line.startswith(f"{ROBOT} is not secured: any process that reaches tcp/127.0.0.1:7999 can command it")
+    assert "security:" in line and "docs/security.md" in line and "\n" not in line
+    assert unsecured_line(load_robot(plain), own_session=False) is None  # a session passed in: not its to say
+    bus = {"interface": "faulty", "channel": "cards-ch", "drop": 0.1, "wrapped": {"interface": "zenoh"}}
+    cards = write_robot(site, "open-can", None, zenoh_cfg={}, bus=bus)
+    port = rendezvous_port("cards-ch")
+    assert f"reaches tcp/127.0.0.1:{port} (CAN) can command its joints" in unsecured_line(load_robot(cards))
+    alone = write_robot(site, "in-process", None, zenoh_cfg={}, bus={"interface": "local"})
+    assert unsecured_line(load_robot(alone)) is None  # nothing outside this process reaches it
+
+
+def _unsecured_records(caplog) -> list[logging.LogRecord]:
+    return [r for r in caplog.records if "is not secured" in r.getMessage()]
+
+
+def test_confsm_robot_on_an_unsecured_config_warns_once_at_start_and_a_secured_one_does_not(site, robot_side, caplog):
+    """Old code: `confsm robot` on a config without `security:` served any local process without a word."""
+    from drivers.real import RealRobot  # OpenCV, imported where needed
+
+    ep = free_tcp_endpoint()
+    plain = write_robot(site, f"open-{endpoint_port(ep)}", None, zenoh_cfg={"listen": [ep]}, bus={"interface": "local"})
+    caplog.set_level(logging.INFO)
+    with RealRobot(load_robot(plain)):
+        pass
+    (record,) = _unsecured_records(caplog)
+    assert record.levelno == logging.WARNING and f"reaches {ep} can command it" in record.getMessage()
+    caplog.clear()
+    with RealRobot(robot_side[0]):
+        pass
+    assert _unsecured_records(caplog) == []
+
+
+def test_confsm_sim_on_an_unsecured_config_warns_once_at_start(caplog):
+    """Old code: the simulator daemon on the default james.yaml served any local process without a word."""
+    pytest.importorskip("mujoco")
+    from sim_bridge.daemon import SimBridge
+
+    ep = free_tcp_endpoint()
+    robot = load_robot(Path(__file__).parents[1] / "configs/robots/james.yaml", [f"zenoh.listen=[{ep}]"])
+    caplog.set_level(logging.INFO)
+    with SimBridge(robot):
+        pass
+    (record,) = _unsecured_records(caplog)
+    assert record.levelno == logging.WARNING
+    assert record.getMessage().startswith(f"james is not secured: any process that reaches {ep} can command it")
+
+
+def test_a_router_on_an_unsecured_config_refuses_to_start_in_one_line(site):
+    plain = write_robot(site, "open-router", None, zenoh_cfg={}, bus={"interface": "local"})
+    done = subprocess.run(
+        [sys.executable, "-m", "drivers.router", str(plain), "--router", free_tcp_endpoint()],
+        capture_output=True,
+        text=True,
+        timeout=WAIT * 3,
+    )
+    assert done.returncode == 2 and done.stdout == ""
+    (line,) = done.stderr.strip().splitlines()
+    assert line.startswith("zenoh router: ") and "security" in line and "open" in line

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import ctypes
 import os
-import selectors
+import queue
 import signal
 import socket
 import subprocess
@@ -51,12 +51,28 @@ def write_robot(path: Path, bus: dict[str, Any], joints: list[JointConfig]) -> P
 
 
 def readline(proc: subprocess.Popen, timeout: float = WAIT) -> str:
-    """The next stdout line of `proc`, or '' if none comes within `timeout` or it exits."""
-    with selectors.DefaultSelector() as sel:
-        sel.register(proc.stdout, selectors.EVENT_READ)
-        if not sel.select(timeout):
-            return ""
-    return proc.stdout.readline()
+    """The next stdout line of `proc`, or '' if none comes within `timeout` or it exits. A reader thread
+    takes the lines (a `select` on the pipe misses lines already in the text stream's buffer)."""
+    lines = getattr(proc, "_lines", None)
+    if lines is None:
+        lines = proc._lines = queue.Queue()
+
+        def read() -> None:
+            try:
+                for line in proc.stdout:
+                    lines.put(line)
+            except (ValueError, OSError):  # the stream was closed under us (`stop_process`)
+                pass
+            lines.put("")
+
+        threading.Thread(target=read, daemon=True).start()
+    try:
+        line = lines.get(timeout=timeout)
+    except queue.Empty:
+        return ""
+    if line == "":
+        lines.put("")  # at the end it stays at the end
+    return line
 
 
 def stop_process(proc: subprocess.Popen, sig: int = signal.SIGINT) -> int:

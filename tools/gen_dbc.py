@@ -13,22 +13,28 @@ Messages (board b = 1..14, node B<b>; the host is node HOST):
 - POSITION_B<b>, STATUS_B<b>: the periodic broadcasts.
 - BOOT_DISCOVER (host -> all), BOOT_REPLY_B<b>: bootloader discovery.
 
+Units. Positions are encoder ticks; speeds are ticks/s, VELOCITY_MOVE acc ticks/s^2, each
+at scale protocol.SPEED_UNIT (one count is 10 ticks/s), so cantools encodes and decodes physical
+values. Degrees are ticks / the joint's `ticks_per_deg` (a robot config's
+can.parts.<part>.joints[].ticks_per_deg), which differs per joint: the signals' comments say so.
+
 Lengths. Broadcasts and bootloader frames have one layout each: their messages have its
 length, and cantools encodes and decodes them strictly. A polling ID carries every command
 to (or from) one board, 1 to 7 bytes long, but a DBC message has one length: DBC has no
 per-multiplexer length and cantools decodes every branch at the message's length (cantools
-issue #401), so no DBC lets cantools decode every polling frame strictly. The polling
-messages get their longest command's length, 7: 7-byte frames (POSITION_MOVE, the encoder,
-error-status and firmware replies) decode strictly, in `cantools monitor` too, and a
-cantools-encoded POSITION_MOVE is a valid frame. Every signal sits at its true position, so
-a command's frame ends where its last signal does (byte 1 without fields; each polling
-message's comment lists the lengths): cut a cantools-encoded frame there before sending it,
-and hold a received frame to that length, then pad it to 7 to decode it
-(`drivers.can.monitor.frame_length`). `python -m drivers.can.monitor` is `cantools monitor`
-with that rule and shows every frame; plain `cantools monitor` says "too short" for the
-shorter polling frames. Padding commands on the bus is no way out: a board rejects a
-command of another length as malformed. Nor is a polling message as long as its shortest
-command: its signals would not fit, so every strict load of the DBC would fail.
+issue #401). The polling messages get their longest command's length, 7
+(protocol.COMMAND_LENGTH), and each command's own length (where its last signal ends) is the
+message's string attribute `CommandLengths` ("GET_CONTROL_MODE=1 MOTION_DONE=1 ...").
+- Encoding: cantools encodes every command at 7 bytes, zero-padded, and a board takes a
+  zero-padded command as the short one (counted in `MotorCard.padded`): what cantools
+  encodes needs no cutting.
+- Decoding: the host sends commands at their own length (a real board may hold a command to
+  it) and boards reply at theirs, so a log holds polling frames shorter than 7 bytes. Strict
+  cantools (`cantools decode`, `decode_message`) says "Wrong data size" for them; no DBC can
+  avoid that (a polling message as long as its shortest command could not hold the others'
+  signals). `cantools decode --no-strict` (`allow_truncated=True` in the API) decodes every
+  frame of a session; `python -m drivers.can.monitor` is `cantools monitor` holding every
+  frame to its command's length (`drivers.can.monitor.frame_length`).
 """
 
 from __future__ import annotations
@@ -38,6 +44,9 @@ import sys
 from pathlib import Path
 
 from cantools.database.can import Database, Message, Node, Signal
+from cantools.database.can.formats.dbc import DbcSpecifics
+from cantools.database.can.formats.dbc.dbc_attribute import DbcAttribute
+from cantools.database.can.formats.dbc.dbc_attribute_definition import DbcAttributeDefinition
 from cantools.database.conversion import BaseConversion
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,6 +58,16 @@ DBC_PATH = ROOT / "drivers" / "can" / "icub_mc.dbc"
 MODES = {int(m): m.name for m in p.ControlMode}
 # Fields that carry a control mode get the mode names as a value table.
 MODE_FIELDS = {"mode", "mode0", "mode1"}
+TICKS_COMMENT = (
+    "Encoder ticks. Degrees = ticks / ticks_per_deg of the joint (robot config "
+    "can.parts.<part>.joints[].ticks_per_deg, sign included; 11.375 = 4096/360 by default)."
+)
+SPEED_COMMENT = (
+    f"One count is {p.SPEED_UNIT:g} {{unit}}. Degrees{{per}} = {{unit}} / ticks_per_deg of the joint "
+    "(robot config can.parts.<part>.joints[].ticks_per_deg)."
+)
+# Each polling command's length in bytes, as a message attribute: a DBC message has one length.
+LENGTHS = DbcAttributeDefinition("CommandLengths", default_value="", kind="BO_", type_name="STRING")
 
 
 def _signal(
@@ -60,17 +79,24 @@ def _signal(
     choices: dict[int, str] | None = None,
     mux: int | None = None,
     is_multiplexer: bool = False,
+    field: str = "",
 ) -> Signal:
-    """A little-endian integer signal at bit `start`, in branch `mux` of CMD if given."""
+    """A little-endian integer signal at bit `start`, in branch `mux` of CMD if given, with the unit and scale
+    protocol.FIELD_UNITS gives its `field`."""
     lo, hi = (-(2 ** (bits - 1)), 2 ** (bits - 1) - 1) if signed else (0, 2**bits - 1)
+    unit, scale = p.FIELD_UNITS.get(field, (None, 1))
+    per = unit[len("ticks") :] if unit else ""  # /s, /s^2
+    comment = TICKS_COMMENT if unit == "ticks" else SPEED_COMMENT.format(unit=unit, per=per) if per else None
     return Signal(
         name,
         start=start,
         length=bits,
         is_signed=signed,
-        conversion=BaseConversion.factory(choices=choices) if choices else None,
-        minimum=lo,
-        maximum=hi,
+        conversion=BaseConversion.factory(scale=scale, choices=choices) if choices or scale != 1 else None,
+        minimum=lo * scale,
+        maximum=hi * scale,
+        unit=unit,
+        comment=comment,
         receivers=receivers,
         is_multiplexer=is_multiplexer,
         multiplexer_ids=None if mux is None else [mux],
@@ -80,16 +106,33 @@ def _signal(
 
 def _layout_signals(layout: p.Layout, receivers: list[str], prefix: str = "", mux: int | None = None) -> list[Signal]:
     return [
-        _signal(prefix + field, 8 * start, 8 * size, signed, receivers, MODES if field in MODE_FIELDS else None, mux)
+        _signal(
+            prefix + field,
+            8 * start,
+            8 * size,
+            signed,
+            receivers,
+            MODES if field in MODE_FIELDS else None,
+            mux,
+            field=field,
+        )
         for field, start, size, signed in layout.signals()
     ]
 
 
 def _message(
-    frame_id: int, name: str, length: int, signals: list[Signal], sender: str, comment: str | None = None
+    frame_id: int,
+    name: str,
+    length: int,
+    signals: list[Signal],
+    sender: str,
+    comment: str | None = None,
+    dbc: DbcSpecifics | None = None,
 ) -> Message:
     # Keep the signals in protocol order (cantools would sort them by start bit).
-    return Message(frame_id, name, length, signals, senders=[sender], comment=comment, sort_signals=None)
+    return Message(
+        frame_id, name, length, signals, senders=[sender], comment=comment, dbc_specifics=dbc, sort_signals=None
+    )
 
 
 def _polling_message(board: int, replies: bool) -> Message:
@@ -102,16 +145,27 @@ def _polling_message(board: int, replies: bool) -> Message:
     ]
     for cmd, layout in layouts.items():
         signals += _layout_signals(layout, [receiver], f"{cmd.name}_", int(cmd))
-    lengths = ", ".join(f"{cmd.name} {layout.length}" for cmd, layout in layouts.items())
-    what = "replies" if replies else "commands"
+    lengths = " ".join(f"{cmd.name}={layout.length}" for cmd, layout in layouts.items())
+    length = max(layout.length for layout in layouts.values())
+    if replies:
+        comment = (
+            "Polling replies: a frame is as long as its command (attribute CommandLengths), not as this message: "
+            "cantools decode --no-strict or python -m drivers.can.monitor decodes every length."
+        )
+    else:
+        comment = (
+            "Polling commands: the host sends a frame as long as its command (attribute CommandLengths); a board "
+            f"also takes one zero-padded to {length} bytes, as cantools encodes it. cantools decode --no-strict "
+            "or python -m drivers.can.monitor decodes every length."
+        )
     return _message(
         p.make_id(p.MsgClass.POLLING_MC, board if replies else p.HOST, p.HOST if replies else board),
         f"MC_{'REPLY' if replies else 'CMD'}_{node}",
-        max(layout.length for layout in layouts.values()),
+        length,
         signals,
         sender,
-        f"Polling {what}: a frame is as long as its command (where the command's last signal ends), "
-        f"not as this message (python -m drivers.can.monitor decodes every length). Bytes: {lengths}.",
+        comment,
+        DbcSpecifics(attributes={LENGTHS.name: DbcAttribute(lengths, LENGTHS)}),
     )
 
 
@@ -139,7 +193,8 @@ def database() -> Database:
     comment = "Bootloader discovery: every board answers BOOT_REPLY."
     messages.append(_fixed_message(discover_id, "BOOT_DISCOVER", p.Layout(()), "HOST", boards, comment))
     host = Node("HOST", comment="Generated by tools/gen_dbc.py from drivers/can/protocol.py; do not edit.")
-    return Database(messages=messages, nodes=[host] + [Node(n) for n in boards])
+    dbc = DbcSpecifics(attribute_definitions={LENGTHS.name: LENGTHS})
+    return Database(messages=messages, nodes=[host] + [Node(n) for n in boards], dbc_specifics=dbc)
 
 
 def dbc_text() -> str:

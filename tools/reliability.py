@@ -22,7 +22,7 @@ LINE = re.compile(
     r"(?P<rate>\d+)% loss: (?P<got>\{.*?\}), retried (?P<retried>\{.*?\})(?:, frames dropped (?P<n>\d+))?"
 )
 
-EMBEDDED = re.compile(r"(?P<run>embedded \d+% loss|camera \d+% drop(?: \(\w+\))?): (?P<result>.*)$", re.M)
+EMBEDDED = re.compile(r"(?P<run>embedded \d+% loss(?: \(\w+\))?|camera \d+% drop(?: \(\w+\))?): (?P<result>.*)$", re.M)
 
 
 def rows(output: str) -> list[str]:

@@ -41,24 +41,36 @@ def main() -> None:
     ap.add_argument("counts", help="comma-separated sample counts, the last the final one")
     ap.add_argument("--task", default="reach")
     ap.add_argument("--metric", default="heldout_reach_error")
+    ap.add_argument("--digits", type=int, default=2, help="decimals of the means and sds")
+    ap.add_argument(
+        "--best-of", help="comma-separated arms: add a row `best_baseline`, their best value per seed and count"
+    )
     args = ap.parse_args()
     counts = [int(c) for c in args.counts.split(",")]
     key, data = args.metric, load(args.root, args.task, args.metric)
+    if args.best_of:
+        arms = args.best_of.split(",")
+        seeds = set.intersection(*(set(data[a]) for a in arms))
+        data["best_baseline"] = {
+            s: {n: {key: min(data[a][s][n][key] for a in arms)} for n in counts} for s in sorted(seeds)
+        }
     ref = data[args.reference]
+    pooled = set(args.best_of.split(",")) if args.reference == "best_baseline" else set()  # not tested against it
     print("| arm | " + " | ".join(map(str, counts)) + " | seeds |")
     print("|---|" + "---|" * (len(counts) + 1))
     for arm, seeds in data.items():
         cells = []
         for n in counts:
             v = np.array([c[n][key] for c in seeds.values() if n in c])
-            cell = f"{v.mean():.2f} ± {v.std(ddof=1):.2f}"
-            if arm != args.reference:
+            cell = f"{v.mean():.{args.digits}f} ± {v.std(ddof=1):.{args.digits}f}"
+            if arm != args.reference and arm not in pooled:
                 d = [ref[s][n][key] - c[n][key] for s, c in seeds.items() if s in ref and n in c and n in ref[s]]
                 cell += f" (p {sign_flip_test(d)['p_two_sided']:.3g}, {sum(x > 0 for x in d)}/{len(d)})"
             cells.append(cell)
         print(f"| {arm} | " + " | ".join(cells) + f" | {len(seeds)} |")
     final = float(np.mean([c[counts[-1]][key] for c in ref.values()]))
     xs = sorted(next(iter(ref.values())))
+    data = {a: seeds for a, seeds in data.items() if a != "best_baseline"}  # a row, no curve
     print(f"\nreference {args.reference}: final mean {key} {final:.3f}")
     for arm, seeds in data.items():
         mean = samples_to_threshold(xs, [np.mean([c[x][key] for c in seeds.values()]) for x in xs], final)

@@ -49,7 +49,7 @@ tasks:
     confidence: {kind: map, grid: [8, 8], sigma_s: 0.02, control_error: prediction, sigma_outcome: 0.05}
     exploration: {mode: passive, episode_steps: 10, memory_start: true}
     evaluation:
-      heldout: heldout/arm7_reach.npz
+      kind: workspace  # the workspace targets are drawn by evaluation.seed: no held-out file to build
       every: 20
       tolerance: 0.05
       workspace_targets: 200

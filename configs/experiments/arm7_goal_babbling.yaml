@@ -35,7 +35,7 @@ tasks:
     confidence: {kind: map, grid: [8, 8], sigma_s: 0.02}
     exploration: {mode: goal_babbling}
     evaluation:
-      heldout: heldout/arm7_reach.npz
+      kind: workspace  # the workspace targets are drawn by evaluation.seed: no held-out file to build
       every: 20
       tolerance: 0.05
       workspace_targets: 200

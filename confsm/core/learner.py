@@ -12,9 +12,10 @@ Beyond the paper (issue #16), each a config option off by default: `network.cont
 conditions Phi and Psi on the joint positions (`ContextModels`, fed from the transitions' `q` and
 `q_next`, which an environment with the `POSTURE` capability gives); `confidence.control_error: outcome`
 scores control by the forward model's verdict on Psi's command; `exploration.mode: motor_babbling |
-goal_babbling` hands the task to the nearest-neighbour baselines of `confsm/core/baselines.py`. A run of
-either kind needs the postures, which the sample store does not keep: such a run is not resumable
-(`learn` raises after a resume)."""
+goal_babbling | lp_goal_babbling` hands the task to the nearest-neighbour baselines of `confsm/core/baselines.py`,
+`active_goal_babbling` to `confsm/core/goal_learner.py` (issue #26; C of its map still switches U and S). Both
+need the postures, which the sample store does not keep: a posture-conditioned run is not resumable (`learn`
+raises after a resume); a baseline's checkpoints carry its memory and the posture it commands from."""
 
 from __future__ import annotations
 
@@ -30,6 +31,8 @@ from confsm.core.confidence import ConfidenceMap, GlobalConfidence, normalised
 from confsm.core.env import Environment, Transition
 from confsm.core.errors import TrainingDiverged
 from confsm.core.exploration import Choice, Explorer
+from confsm.core.goal_learner import MODE as ACTIVE_GOAL_BABBLING
+from confsm.core.goal_learner import ActiveGoalBabbling
 from confsm.core.mlp import Bounds, MLPBank, Scaler, SensorimotorModels, fit_with_retries, model_scalers
 from confsm.core.state_space import command_box, s_space_command
 from confsm.core.steps import StepRecord
@@ -199,7 +202,11 @@ class TaskLearner:
         self._pending: tuple | None = None  # (q, q_next) of the step make_record saw last
         self._episode_left, self._episode_goal, self._returning = 0, None, False  # exploration.episode_steps
         self.memory = NearestNeighbourModel(cfg.motor_dim, cfg.state_dim) if cfg.exploration.memory_start else None
-        self.baseline = NNBaseline(cfg, self.explore_rng) if cfg.exploration.mode in BASELINE_MODES else None
+        self.baseline: NNBaseline | ActiveGoalBabbling | None = None
+        if cfg.exploration.mode in BASELINE_MODES:
+            self.baseline = NNBaseline(cfg, self.explore_rng)
+        elif cfg.exploration.mode == ACTIVE_GOAL_BABBLING:
+            self.baseline = ActiveGoalBabbling(cfg, self.explore_rng, lambda g: self.control[self.control.cell(g)])
         self.total_steps = 0
         self.epoch_stats = self._zero_stats()
         self.last_eta: float | None = None  # the rate the last fit ran at (below eta after a divergence)
@@ -208,6 +215,10 @@ class TaskLearner:
     @staticmethod
     def _zero_stats() -> dict[str, int]:
         return {"steps": 0, "valid": 0, "s_space": 0, "clipped": 0}
+
+    def command_box(self) -> tuple:
+        """The box the task's commands lie in: the U-space box, or a baseline's displacements."""
+        return command_box(self.cfg.motor) if self.baseline is None else self.baseline.command_box()
 
     def start_epoch(self) -> None:
         self.epoch_stats = self._zero_stats()
@@ -223,8 +234,8 @@ class TaskLearner:
 
     def choose(self, s: np.ndarray | None) -> Choice:
         if self.baseline is not None:
-            u, goal = self.baseline.command(self.q_now)
-            return Choice(u, "U" if goal is None else "S", goal)
+            u, goal, mode = self.baseline.command(self.q_now)
+            return Choice(u, mode, goal)
         if self.context and self.q_now is not None:
             self.models.q_now = self.q_now
         if self.cfg.exploration.episode_steps > 0:
@@ -291,7 +302,13 @@ class TaskLearner:
         self._pending = (q, q_next)
         if q_next is not None:
             self.q_now = np.asarray(q_next, float)
-        if tr.valid:
+        scores = getattr(self.baseline, "prediction_error", None)
+        if scores is not None:  # active goal babbling: its forward model's error on the posture reached
+            e_u = e_s = scores(q_next, tr.s_next)
+            cell = None if tr.s_next is None or e_u is None else self.control.index(self.control.cell(tr.s_next))
+            if choice.goal is not None and tr.s_next is not None:
+                e_p = float(np.linalg.norm(choice.goal - tr.s_next))
+        elif tr.valid:
             kw = {"q": q} if self.context and q is not None else {}
             u_hat = self.models.control(tr.s, ds, **kw)
             if self.cfg.confidence.control_error == "outcome":
@@ -392,7 +409,8 @@ class TaskLearner:
     def learn(self, iterations: int) -> None:
         """L iterations of off-line learning of Phi and Psi on all samples so far."""
         if self.baseline is not None:
-            return  # the nearest-neighbour memory grows with every step; nothing to train
+            self.baseline.learn()  # the memory grows with every step; a forward model is refitted on it
+            return
         if self._s and self.context:
             if len(self._q) != len(self._s):
                 raise RuntimeError(f"task {self.name}: posture-conditioned runs need every posture (no resume)")
@@ -465,7 +483,11 @@ class TaskLearner:
             "explore_rng": self.explore_rng.bit_generator.state,
             "train_rng": self.train_rng.bit_generator.state,
             "total_steps": self.total_steps,
-        }
+        } | ({} if self.baseline is None else {"baseline": self._baseline_state()})
+
+    def _baseline_state(self) -> dict:
+        """A baseline's memory and the posture it commands from: neither is in the store."""
+        return {**self.baseline.state_dict(), "q_now": None if self.q_now is None else self.q_now.tolist()}
 
     def load_state_dict(self, d: dict) -> None:
         """Restore a checkpoint; training samples are not in it (they come back from the store)."""
@@ -490,4 +512,10 @@ class TaskLearner:
         self.explore_rng.bit_generator.state = d["explore_rng"]
         self.train_rng.bit_generator.state = d["train_rng"]
         self.total_steps = 0  # recounted by add_sample/apply while the store is read back
+        if self.baseline is not None:
+            if "baseline" not in d:
+                raise ValueError(f"task {self.name}: the checkpoint has no {self.cfg.exploration.mode} memory")
+            self.baseline.load_state_dict(d["baseline"])
+            q_now = d["baseline"]["q_now"]
+            self.q_now = None if q_now is None else np.asarray(q_now, float)
         self._s, self._u, self._ds, self._q = [], [], [], []

@@ -14,6 +14,9 @@ nearest-neighbour baselines; observed at the hand it also serves the workspace e
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import numpy as np
 
 from confsm.config import ExperimentConfig, PlanarConfig
@@ -59,6 +62,7 @@ class PlanarArm(Environment):
         self._time = 0.0
         self._last: np.ndarray | None = None
         self._fresh = False  # whether _last was observed at the current pose
+        self._noise_on = True  # off inside a noise-free `evaluation`
 
     @property
     def capabilities(self) -> frozenset[str]:
@@ -113,7 +117,7 @@ class PlanarArm(Environment):
             self._last = None
         else:
             noise = self.cfg.hand_noise if self.cfg.observe == "hand" else self.cfg.noise_px
-            if noise > 0:
+            if noise > 0 and self._noise_on:
                 p = p + self._rng.normal(0.0, noise, 2)
             self._last = p
         self._fresh = True
@@ -157,6 +161,18 @@ class PlanarArm(Environment):
 
     def joint_positions(self) -> np.ndarray:
         return self._q.copy()
+
+    @contextmanager
+    def evaluation(self, seed: int, noisy: bool = True) -> Iterator[None]:
+        """An evaluation's own world (issue #26): observation noise from a stream seeded by `seed` (none with
+        `noisy=False`); afterwards the pose, time and training noise stream are as they were, so evaluating
+        changes neither the training samples nor where the next step starts."""
+        kept = self._rng, self._q.copy(), self._time, self._last, self._fresh, self._noise_on
+        self._rng, self._noise_on = np.random.default_rng([seed, 0xE7A1]), noisy
+        try:
+            yield
+        finally:
+            self._rng, self._q, self._time, self._last, self._fresh, self._noise_on = kept
 
     def move_to(self, q: np.ndarray) -> None:
         self._q = np.clip(np.asarray(q, dtype=float), self._low, self._high)

@@ -63,20 +63,28 @@ ARMS: dict[str, dict[str, Any]] = {
     # task's joint_low/joint_high and an environment that reports postures: the arm7_*.yaml experiments).
     "motor_babbling": {"mode": "motor_babbling"},
     "goal_babbling": {"mode": "goal_babbling"},
+    "lp_goal_babbling": {"mode": "lp_goal_babbling"},
 }
 
 # (key, title, lower is better)
 METRICS = [
     ("heldout_reach_error", "held-out reaching error", True),
-    ("workspace_reach_error", "workspace reaching error (issue #16)", True),
+    ("workspace_reach_error", "workspace reaching error", True),
+    ("workspace_reach_error_noise_free", "workspace reaching error, observed without noise", True),
     ("heldout_reach_success", "reaching success rate", False),
     ("heldout_prediction_error", "held-out prediction error", True),
-    ("heldout_coverage", "coverage (reachable cells visited)", False),
-    ("heldout_confidence_coverage", "confidence coverage (reachable cells, C > 0.5)", False),
-    ("control_confidence", "mean control confidence (map)", False),
-    ("s_space_share", "S-space share of the epoch's steps", False),
+    ("heldout_coverage", "reachable coverage", False),
+    ("heldout_confidence_coverage", "reachable confidence coverage", False),
+    ("control_confidence", "mean control confidence", False),
+    ("s_space_share", "S-space share of the epoch", False),
 ]
-TESTED = ["heldout_reach_error", "workspace_reach_error", "heldout_prediction_error", "heldout_coverage"]
+TESTED = [
+    "heldout_reach_error",
+    "workspace_reach_error",
+    "workspace_reach_error_noise_free",
+    "heldout_prediction_error",
+    "heldout_coverage",
+]
 
 
 def primary_metric(curves: dict[str, Any], ref: str) -> str:
@@ -134,7 +142,7 @@ def compare(
     `scheduler`: None, the runner's pool of `jobs`; else a Dask scheduler address, a `distributed.Client`
     or any `concurrent.futures.Executor` (`confsm.evaluation.runners.open_executor`)."""
     from confsm.config import load_experiment
-    from confsm.evaluation.heldout import heldout_path
+    from confsm.evaluation.heldout import heldout_path, needs_heldout
 
     runner = runner or CliRunner()
     out = Path(out)
@@ -162,7 +170,7 @@ def compare(
     # Held-out sets first, once per file (every arm of one robot shares them).
     for exp in dict.fromkeys(a.experiment for a in arms):
         cfg = load_experiment(exp, split_overrides(extra)[0])
-        missing = [t for t in cfg.tasks if not heldout_path(cfg, exp, t).exists()]
+        missing = [t for t, tc in cfg.tasks.items() if needs_heldout(tc) and not heldout_path(cfg, exp, t).exists()]
         if missing:
             progress(f"building the held-out sets of {exp} ({', '.join(missing)})")
             runner.heldout(exp, extra, out / "logs" / f"heldout_{Path(exp).stem}.log")

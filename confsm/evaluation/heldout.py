@@ -36,7 +36,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from confsm.config import ROBOT_ENVIRONMENTS
+from confsm.config import BUILTIN_EVALUATORS, ROBOT_ENVIRONMENTS
 from confsm.core.confidence import ConfidenceMap
 from confsm.core.state_space import command_box, state_distance, tolerance, u_space_command
 from drivers.config import ConfigError
@@ -135,11 +135,20 @@ def _body(b: dict[str, str | None]) -> str:
     return f"real robot {b['robot']}" if b["simulator"] is None else f"simulator {b['simulator']}"
 
 
+def needs_heldout(task: TaskConfig) -> bool:
+    """Whether a task's evaluators may read a held-out set: not when it names built-ins other than `heldout`
+    only (`kind: workspace` draws its targets by `evaluation.seed`: nothing to build or commit)."""
+    kinds = task.evaluation.kinds()
+    return "heldout" in kinds or not all(k in BUILTIN_EVALUATORS for k in kinds)
+
+
 def load_heldouts(cfg: ExperimentConfig, experiment_path: str | Path) -> dict[str, HeldOut]:
     """Every task's held-out set, its first `evaluation.targets` trials; a missing file is an error that says
     how to build it, a set of other dimensions or with fewer trials a ConfigError naming the field."""
     out = {}
     for name, task in cfg.tasks.items():
+        if not needs_heldout(task):
+            continue
         path = heldout_path(cfg, experiment_path, name)
         if not path.exists():
             raise FileNotFoundError(f"{path}: no held-out set for task {name}; build it with `confsm heldout`")

@@ -25,6 +25,7 @@ import io
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -329,7 +330,9 @@ class WorkspaceEvaluator(Evaluator):
     one-shot inverse); the error is the distance from the target to the noise-free state reached
     (`env.project`). Measured at epoch 0 and when the task's sample count is one of `evaluation.at_samples`
     (every epoch when empty, and at the last one). Returns `workspace_reach_error` (mean),
-    `workspace_reach_median` and `workspace_reach_p90`.
+    `workspace_reach_median` and `workspace_reach_p90`; on an environment with its own evaluation world
+    (`PlanarArm.evaluation`: observation noise from a seeded stream of its own, the training stream and
+    pose left as they were) also `workspace_reach_error_noise_free`, the same trials observed without noise.
     """
 
     requires = frozenset({WORKSPACE})
@@ -350,18 +353,28 @@ class WorkspaceEvaluator(Evaluator):
             return {}
         if ev.at_samples and epoch not in (0, self.cfg.epochs) and learner.total_steps not in ev.at_samples:
             return {}
-        home = env.home
-        errors = []
+        own_world = getattr(env, "evaluation", None)  # the planar arm's: its own noise stream, nothing changed after
+        out: dict[str, Any] = {}
+        for noisy in (True, False) if own_world else (True,):
+            with own_world(ev.seed, noisy) if own_world else nullcontext():
+                e = self._errors(learner, env, ev.workspace_steps)
+            if noisy:
+                out.update(
+                    workspace_reach_error=float(e.mean()),
+                    workspace_reach_median=float(np.median(e)),
+                    workspace_reach_p90=float(np.quantile(e, 0.9)),
+                )
+            else:
+                out["workspace_reach_error_noise_free"] = float(e.mean())
+        return out
+
+    def _errors(self, learner: TaskLearner, env: WorkspaceEnvironment, steps: int) -> np.ndarray:
+        home, errors = env.home, []
         for target in self.targets(learner.name, env):
             env.move_to(home)
-            learner.reach(env, target, ev.workspace_steps)
+            learner.reach(env, target, steps)
             errors.append(float(np.linalg.norm(env.project(env.joint_positions()) - target)))
-        e = np.asarray(errors)
-        return {
-            "workspace_reach_error": float(e.mean()),
-            "workspace_reach_median": float(np.median(e)),
-            "workspace_reach_p90": float(np.quantile(e, 0.9)),
-        }
+        return np.asarray(errors)
 
 
 def evaluator_class(name: str, source: str = "", field: str = "evaluation.kind") -> type[Evaluator]:
@@ -450,10 +463,10 @@ def summary_lines(cfg: ExperimentConfig, run_dir: str | Path) -> list[str]:
             what = "workspace" if key.startswith("workspace") else "held-out"
             parts.append(f"{what} reaching error {reached[-1][key]:.2f}{unit} at {reached[-1]['samples']} samples")
         if mine[-1].get("heldout_coverage") is not None:
-            parts.append(f"coverage {mine[-1]['heldout_coverage']:.2f} of the reachable cells")
+            parts.append(f"reachable coverage {mine[-1]['heldout_coverage']:.2f}")
         steps = sum(m["epoch_steps"] for m in mine)
         share = sum(m["s_space_steps"] for m in mine) / steps if steps else 0.0
-        parts.append(f"S-space share {share:.2f} of {steps} steps")
+        parts.append(f"S-space share of the run {share:.2f} ({steps} steps)")
         out.append(f"confsm: {name}: " + ", ".join(parts))
     figures = sorted(p.name for p in run.glob("*.png"))
     if figures:

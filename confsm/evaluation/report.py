@@ -12,8 +12,11 @@ From each run's config, metrics.jsonl, sample store and held-out evaluations (`e
   replayed from the stored errors) and the activeness rate (share of S-space steps over the last
   K steps) against the task's exploration steps (robot time would include the evaluations);
   for the iCub runs the paper's fixation/reaching x active/random panels;
-- `heldout_<task>.png`: held-out reaching error, success, prediction error and coverages per epoch.
-Multi-dimensional states are drawn as 2-D views: each camera of a marker state, or pairs of angles.
+- `heldout_<task>.png`: held-out reaching error, success, prediction error and reachable coverages per
+  evaluation (`confsm.run.figures.heldout_figure`).
+Legends name the arms (`--labels`, `confsm compare`'s arm names; the experiment names by default), a single
+run's figures no run; metric names: `confsm.run.metric_names`. Multi-dimensional states are drawn as
+2-D views: each camera of a marker state, or pairs of angles.
 """
 
 from __future__ import annotations
@@ -32,17 +35,11 @@ from matplotlib.artist import Artist  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from confsm.core.state_space import default_tolerance, state_unit  # noqa: E402
+from confsm.run import figures  # noqa: E402
 from confsm.run.figures import save, write_comparison, write_run_figures  # noqa: E402
 from confsm.run.folder import CONFIG, STORE, RunFolderError, eval_files, read_config, read_metrics  # noqa: E402
+from confsm.run.metric_names import NAMES  # noqa: E402
 from confsm.run.store import SampleStore  # noqa: E402
-
-HELDOUT_CURVES = [
-    ("heldout_reach_error", "held-out reaching error"),
-    ("heldout_reach_success", "reaching success rate"),
-    ("heldout_prediction_error", "held-out prediction error"),
-    ("heldout_coverage", "coverage (reachable cells visited)"),
-    ("heldout_confidence_coverage", "confidence coverage (C > 0.5)"),
-]
 
 
 class Run:
@@ -61,9 +58,7 @@ class Run:
 
     def series(self, task: str, key: str) -> tuple[np.ndarray, np.ndarray]:
         """(samples, values) over the epochs where `key` was measured."""
-        pts = [(m["tasks"][task]["samples"], m["tasks"][task].get(key)) for m in self.metrics if task in m["tasks"]]
-        pts = [(x, y) for x, y in pts if y is not None]
-        return np.array([p[0] for p in pts], float), np.array([p[1] for p in pts], float)
+        return figures.metric_series(self.metrics, task, key)
 
     def last(self, task: str) -> dict:
         """The task's entry in the last metrics line that has it ({} before any)."""
@@ -86,7 +81,7 @@ class Run:
         alpha, sigma = t["confidence"]["alpha"], t["confidence"]["sigma_u"]
         c, conf = 0.0, []
         for r in recs:  # eq. 11-12 on the scored steps, as GlobalConfidence did during the run
-            if r.scored:
+            if r.scored and r.e_u is not None:  # a step without an inverse error (a bootstrap step) leaves C
                 c = (1 - alpha) * c + alpha * math.exp(-(r.e_u**2) / (2 * sigma**2))
             conf.append(c)
         return {
@@ -196,14 +191,27 @@ def _tol(run: Run, task: str) -> float:
     return float(given) if given is not None else default_tolerance(t["state"]["kind"])
 
 
-def confidence_activeness_figure(runs: Sequence[Run]) -> Figure:
-    """Fig. 9: rows = tasks, columns = runs; global control confidence and activeness rate per exploration step.
+# Fig. 9's curves: (legend text, the name it is called by elsewhere)
+FIG9_LABELS = {
+    "confidence": f"{NAMES['control_confidence_global']} C (eq. 12)",
+    "cell": "C of the visited cell",
+    "rate": f"{NAMES['activeness']}: S-space share of the last K steps",
+}
 
-    One legend for every panel, below them, where it hides no curve.
+
+def confidence_activeness_figure(runs: Sequence[Run]) -> Figure:
+    """Fig. 9: rows = tasks, columns = runs (titled by the arm when there are several); global control
+    confidence and activeness rate per exploration step, both from 0 to 1.
+
+    One legend for every panel, below them, as wide as the figure allows: it hides no curve and fits the figure.
     """
     tasks = list(dict.fromkeys(t for r in runs for t in r.tasks))
     fig, axes = plt.subplots(
-        len(tasks), len(runs), figsize=(4.2 * len(runs), 2.6 * len(tasks) + 0.5), squeeze=False, layout="constrained"
+        len(tasks),
+        len(runs),
+        figsize=(max(4.2 * len(runs), 5.0), 2.6 * len(tasks) + 0.9),
+        squeeze=False,
+        layout="constrained",
     )
     legend: dict[str, Artist] = {}
     for j, run in enumerate(runs):
@@ -219,7 +227,7 @@ def confidence_activeness_figure(runs: Sequence[Run]) -> Figure:
                     np.arange(1, len(d["s_space"]) + 1), k
                 )
                 step = np.arange(1, len(d["time"]) + 1)
-                ax.plot(step, d["confidence"], color="tab:blue", label="confidence (global C)")
+                ax.plot(step, d["confidence"], color="tab:blue", label=FIG9_LABELS["confidence"])
                 if run.cfg["tasks"][task]["confidence"]["kind"] == "map":
                     ax.plot(
                         step,
@@ -228,17 +236,20 @@ def confidence_activeness_figure(runs: Sequence[Run]) -> Figure:
                         color="tab:blue",
                         ms=1.5,
                         alpha=0.3,
-                        label="C of the visited cell",
+                        label=FIG9_LABELS["cell"],
                     )
-                ax.plot(step, rate, color="tab:orange", label="activeness rate (S-space share of the last K steps)")
+                ax.plot(step, rate, color="tab:orange", label=FIG9_LABELS["rate"])
             ax.set_ylim(0, 1.02)
-            ax.set_title(f"{task}, {run.label} (K = {k})", fontsize=9)
+            ax.set_title(f"{task}, {run.label} (K = {k})" if len(runs) > 1 else f"{task} (K = {k})", fontsize=9)
             ax.set_xlabel(f"exploration steps of {task}", fontsize=8)
+            if j == 0 or tasks[i] not in runs[j - 1].tasks:
+                ax.set_ylabel("confidence, activeness rate", fontsize=8)
             ax.tick_params(labelsize=7)
             handles, labels = ax.get_legend_handles_labels()
             legend.update(zip(labels, handles, strict=True))
     if legend:
-        where = {"loc": "outside lower center", "ncols": min(len(legend), 3)}
+        # one column per run fits (each label is at most a panel wide)
+        where = {"loc": "outside lower center", "ncols": max(1, min(len(legend), len(runs)))}
         fig.legend(legend.values(), legend.keys(), **where, fontsize=7, markerscale=4)
     return fig
 
@@ -248,29 +259,12 @@ def fig_confidence_activeness(runs: Sequence[Run], path: Path) -> Path:
 
 
 def heldout_figure(runs: Sequence[Run], task: str) -> Figure | None:
-    """Held-out metrics per epoch against the number of samples, one line per run; errors in the state's unit."""
+    """Held-out metrics per evaluation against the samples, a line per run named by its label (the arm)."""
     have = [r for r in runs if task in r.tasks]
-    keys = [(k, t) for k, t in HELDOUT_CURVES if any(len(r.series(task, k)[0]) for r in have)]
-    if not keys:
+    if not have:
         return None
-    unit = state_unit(have[0].cfg, task)
-    fig, axes = plt.subplots(1, len(keys), figsize=(3.3 * len(keys), 3.0), squeeze=False)
-    for ax, (key, title) in zip(axes[0], keys, strict=True):
-        for run in have:
-            x, y = run.series(task, key)
-            ax.plot(x, y, "-o", ms=3, label=run.label)
-        ax.set_title(title, fontsize=9)
-        ax.set_xlabel("samples", fontsize=8)
-        ax.tick_params(labelsize=7)
-        if key in ("heldout_reach_error", "heldout_prediction_error"):
-            ax.set_yscale("log")
-            ax.set_ylabel(f"mean error ({unit})", fontsize=8)
-        else:
-            ax.set_ylim(0, 1.02)
-            ax.set_ylabel("share of trials" if key == "heldout_reach_success" else "share of cells", fontsize=8)
-    axes[0, 0].legend(fontsize=7)
-    fig.tight_layout()
-    return fig
+    several = len(have) > 1
+    return figures.heldout_figure([(r.label if several else None, r.metrics, task) for r in have], have[0].cfg)
 
 
 def fig_heldout(runs: Sequence[Run], task: str, path: Path) -> Path | None:
@@ -312,11 +306,22 @@ def _parameters(run: Run) -> list[str]:
     return lines
 
 
+# the final table's metric columns: (key, as a percentage)
+FINAL_COLUMNS = [
+    ("s_space_share", True),
+    ("s_space_share_run", True),
+    ("heldout_reach_error", False),
+    ("heldout_reach_success", True),
+    ("heldout_prediction_error", False),
+    ("heldout_coverage", True),
+    ("heldout_confidence_coverage", True),
+]
+
+
 def _final_table(runs: Sequence[Run]) -> list[str]:
     rows = [
-        "| run | task | epochs | samples | S-space share (last epoch) | reach error | success | "
-        "prediction error | coverage | confidence coverage | wall time (s) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| run | task | epochs | samples | " + " | ".join(NAMES[k] for k, _ in FINAL_COLUMNS) + " | wall time (s) |",
+        "|---|---|---|---|" + "---|" * len(FINAL_COLUMNS) + "---|",
     ]
     for run in runs:
         if not run.metrics:
@@ -326,14 +331,16 @@ def _final_table(runs: Sequence[Run]) -> list[str]:
             m = run.last(task)
             if not m:
                 continue
-            share = m["s_space_steps"] / m["epoch_steps"] if m.get("epoch_steps") else None
+            mine = [x["tasks"][task] for x in run.metrics if task in x["tasks"]]
+            steps = sum(x["epoch_steps"] for x in mine)
+            values = {
+                **m,
+                "s_space_share": m["s_space_steps"] / m["epoch_steps"] if m.get("epoch_steps") else None,
+                "s_space_share_run": sum(x["s_space_steps"] for x in mine) / steps if steps else None,
+            }
+            cells = " | ".join(_fmt(values.get(k), pct) for k, pct in FINAL_COLUMNS)
             epoch = m.get("task_epoch", last["epoch"])
-            rows.append(
-                f"| {run.label} | {task} | {epoch} | {m['samples']} | {_fmt(share, True)} | "
-                f"{_fmt(m.get('heldout_reach_error'))} | {_fmt(m.get('heldout_reach_success'), True)} | "
-                f"{_fmt(m.get('heldout_prediction_error'))} | {_fmt(m.get('heldout_coverage'), True)} | "
-                f"{_fmt(m.get('heldout_confidence_coverage'), True)} | {last['wall_time']:.1f} |"
-            )
+            rows.append(f"| {run.label} | {task} | {epoch} | {m['samples']} | {cells} | {last['wall_time']:.1f} |")
     return rows
 
 
@@ -342,7 +349,8 @@ def _fig5_title(name: str) -> str:
     for prefix, title in (
         ("fig5_confidence_maps", "Fig. 5 left: confidence maps (light = confident)"),
         ("fig5_s_space", "Fig. 5 right: S-space steps per epoch"),
-        ("confidence", "Confidence and confidence coverage per epoch"),
+        ("confidence", f"Confidence, {NAMES['confidence_coverage']} and {NAMES['visited_coverage']} per epoch"),
+        ("heldout_", "Held-out metrics, "),
     ):
         if name.startswith(prefix):
             return title + name[len(prefix) : -len(".png")].replace("_", " ")
@@ -382,9 +390,9 @@ def write_report(
             figs += [(f"{_fig5_title(f.name)}, {task}", f) for f in made]
     tasks = list(dict.fromkeys(t for r in runs for t in r.tasks))
     for task in tasks:
-        f = fig_heldout(runs, task, out / f"heldout_{task}.png")
+        f = None if len(runs) == 1 else fig_heldout(runs, task, out / f"heldout_{task}.png")  # one run: its own
         if f:
-            figs.append((f"held-out metrics, {task}", f))
+            figs.append((f"Held-out metrics, {task}", f))
         for i, run in enumerate(runs):
             if task not in run.tasks:
                 continue
@@ -406,10 +414,12 @@ def write_report(
     md += _final_table(runs)
     md += [
         "",
-        "Reaching error: mean final distance to held-out targets after the closed-loop S-space commands "
-        "(pixels, mean over cameras, for a marker state; degrees for joint angles); coverage: share of the "
-        "reachable cells (from the held-out babbling run) with a training sample; confidence coverage: "
-        "share of reachable cells with control C > 0.5 (`confsm/evaluation/metrics.py`).",
+        f"{NAMES['heldout_reach_error'].capitalize()}: mean final distance to held-out targets after the "
+        "closed-loop S-space commands (pixels, mean over cameras, for a marker state; degrees for joint angles); "
+        f"{NAMES['heldout_coverage']}: share of the reachable cells (the grid's cells holding a held-out state) "
+        f"with a training sample; {NAMES['heldout_confidence_coverage']}: share of reachable cells with control "
+        f"C > 0.5 (`confsm/evaluation/metrics.py`); {NAMES['s_space_share']}: of the last epoch's steps, "
+        f"{NAMES['s_space_share_run']}: of all the task's steps.",
         "",
         "## Figures",
         "",

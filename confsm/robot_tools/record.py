@@ -1,18 +1,24 @@
-"""Record a robot (cameras, clock, CAN frames, joint states, marker detections) and a run (the learner's
-steps) to MCAP, and replay a recording onto Zenoh and the CAN bus in robot-time order.
+"""Record a robot (cameras, calibration, clock, CAN frames, joint states, marker detections) and a run (the
+camera frames the learner used, with their detections, and its steps) to MCAP, and replay a recording onto
+Zenoh and the CAN bus in robot-time order.
 
-Every message is JSON with a JSON schema, so Foxglove Studio and `mcap` tools read the file as it is:
+Every message is JSON with a JSON schema, Foxglove's own where one exists, so Foxglove and `mcap` tools read
+the file as it is:
 
 | topic | schema | what |
 |---|---|---|
 | `/<robot>/cam/<name>/image` | `foxglove.RawImage` (`foxglove.CompressedImage` for JPEG) | camera frames |
-| `/<robot>/cam/<name>/marker` | `confsm.MarkerDetection` | `confsm.envs.vision.detect_marker` on each frame |
-| `/<robot>/clock` | `confsm.Clock` | the robot's clock ticks |
+| `/<robot>/cam/<name>/calibration` | `foxglove.CameraCalibration` | the camera's intrinsics, with each frame |
+| `/<robot>/cam/<name>/marker` | `foxglove.ImageAnnotations` | `detect_marker` on each frame: a circle |
+| `/<robot>/clock` | `confsm.Clock` | the robot's clock ticks (Foxglove has no clock schema) |
 | `/<robot>/can` | `confsm.CanFrame` | every CAN frame on the bus (id, data base64, robot-time stamp) |
-| `/<robot>/joints` | `confsm.JointState` | joint angles (deg) decoded from the cards' POSITION broadcasts |
+| `/<robot>/joints` | `foxglove.JointStates` | joint angles (rad) decoded from the cards' POSITION broadcasts |
 | `/learner/<task>/step` | `confsm.LearnerStep` | a run's stored steps: mode U/S, state, command, confidence |
 
-Log times are robot time (ns since 1970); the file's metadata `robot` holds the robot config (JSON)
+A marker annotation's metadata holds the detection (`found`, `u`, `v` in [-1, 1], `area` in pixels). A run's
+recording (`confsm run/learn --record`) subscribes to the cameras as well: a world in lockstep renders only
+the frames a learner waits for, so these are the frames the learner used (a free-running robot's are all its
+frames). Log times are robot time (ns since 1970); the file's metadata `robot` holds the robot config (JSON)
 and `replay` uses it to open the same bus and Zenoh endpoints.
 """
 
@@ -25,7 +31,7 @@ import math
 import threading
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -33,16 +39,18 @@ import can
 import numpy as np
 
 from drivers import config as _config
-from drivers.camera import CameraSubscriber, Frame, encode_frame, image_key
+from drivers.camera import CameraInfo, CameraSubscriber, Frame, encode_frame, image_key
 from drivers.can import protocol as p
 from drivers.clock import Tick, clock_key
+from drivers.outlets import stamp_ns
 from drivers.teardown import Closing
 
 if TYPE_CHECKING:
     import zenoh
 
+    from confsm.config import ExperimentConfig
     from confsm.core.steps import StepRecord
-    from confsm.envs.vision import MarkerConfig
+    from confsm.envs.vision import Detection, MarkerConfig
     from drivers.robot import RobotConfig
 
 log = logging.getLogger("confsm.robot_tools.record")
@@ -67,6 +75,105 @@ _INT, _BOOL, _STR = {"type": "integer"}, {"type": "boolean"}, {"type": "string"}
 _COUNT = {"type": "integer", "minimum": 0}
 _OPT_NUM = {"type": ["number", "null"]}
 
+_COLOR = _object("foxglove.Color", {c: _NUM for c in "rgba"}) | {"required": list("rgba")}
+_POINT2 = _object("foxglove.Point2", {"x": _NUM, "y": _NUM}) | {"required": ["x", "y"]}
+_PAIR = _object("foxglove.KeyValuePair", {"key": _STR, "value": _STR}) | {"required": ["key", "value"]}
+_PAIRS = {"type": "array", "items": _PAIR}
+
+
+def _fixed(n: int) -> dict:
+    return {"type": "array", "items": _NUM, "minItems": n, "maxItems": n}
+
+
+def _required(schema: dict, *names: str) -> dict:
+    return schema | {"required": list(names)}
+
+
+# Foxglove's schemas (foxglove-sdk schemas/jsonschema/*.json): the fields we write, with their required ones.
+FOXGLOVE = (
+    _required(
+        _object(
+            "foxglove.JointStates",
+            {
+                "timestamp": _TIME,
+                "joints": {
+                    "type": "array",
+                    "items": _required(
+                        _object("foxglove.JointState", {"name": _STR, "position": _NUM, "velocity": _NUM}), "name"
+                    ),
+                },
+            },
+            "The state of a set of joints at a given time.",
+        ),
+        "timestamp",
+        "joints",
+    ),
+    _required(
+        _object(
+            "foxglove.ImageAnnotations",
+            {
+                "timestamp": _TIME,
+                "circles": {
+                    "type": "array",
+                    "items": _required(
+                        _object(
+                            "foxglove.CircleAnnotation",
+                            {
+                                "timestamp": _TIME,
+                                "position": _POINT2,
+                                "diameter": _NUM,
+                                "thickness": _NUM,
+                                "fill_color": _COLOR,
+                                "outline_color": _COLOR,
+                                "metadata": _PAIRS,
+                            },
+                        ),
+                        "timestamp",
+                        "position",
+                        "diameter",
+                        "thickness",
+                        "fill_color",
+                        "outline_color",
+                    ),
+                },
+                "points": {"type": "array", "items": {"title": "foxglove.PointsAnnotation", "type": "object"}},
+                "texts": {"type": "array", "items": {"title": "foxglove.TextAnnotation", "type": "object"}},
+                "metadata": _PAIRS,
+            },
+            "Array of annotations for a 2D image",
+        ),
+        "circles",
+        "points",
+        "texts",
+    ),
+    _required(
+        _object(
+            "foxglove.CameraCalibration",
+            {
+                "timestamp": _TIME,
+                "frame_id": _STR,
+                "width": _COUNT,
+                "height": _COUNT,
+                "distortion_model": _STR,
+                "D": {"type": "array", "items": _NUM},
+                "K": _fixed(9),
+                "R": _fixed(9),
+                "P": _fixed(12),
+            },
+            "Camera calibration parameters",
+        ),
+        "timestamp",
+        "frame_id",
+        "width",
+        "height",
+        "distortion_model",
+        "D",
+        "K",
+        "R",
+        "P",
+    ),
+)
+
 SCHEMAS: dict[str, dict] = {
     s["title"]: s
     for s in (
@@ -88,24 +195,10 @@ SCHEMAS: dict[str, dict] = {
             {"timestamp": _TIME, "frame_id": _STR, "data": _B64, "format": _STR},
             "A compressed image",
         ),
-        _object(
-            "confsm.MarkerDetection",
-            {"timestamp": _TIME, "frame_id": _STR, "found": _BOOL, "x": _NUM, "y": _NUM, "u": _NUM, "v": _NUM}
-            | {"area": _NUM},
-        ),
         _object("confsm.Clock", {"time": _NUM, "seq": _INT, "frames": _INT, "images": _INT, "lockstep": _BOOL}),
         _object(
             "confsm.CanFrame",
             {"timestamp": _NUM, "id": _INT, "extended": _BOOL, "remote": _BOOL, "dlc": _INT, "data": _B64},
-        ),
-        _object(
-            "confsm.JointState",
-            {
-                "timestamp": _NUM,
-                "board": _INT,
-                "name": {"type": "array", "items": _STR},
-                "position": {"type": "array", "items": _NUM},
-            },
         ),
         _object(
             "confsm.LearnerStep",
@@ -122,12 +215,9 @@ SCHEMAS: dict[str, dict] = {
                 "valid": _BOOL,
             },
         ),
+        *FOXGLOVE,
     )
 }
-
-
-def stamp_ns(t: float) -> int:
-    return max(0, round(t * 1e9))
 
 
 def _time(t: float) -> dict[str, int]:
@@ -211,6 +301,49 @@ def frame_message(name: str, frame: Frame, data: bytes | memoryview | None = Non
     }
 
 
+def calibration(name: str, info: CameraInfo, t: float) -> dict:
+    """A camera's `foxglove.CameraCalibration`: pinhole, no distortion (`plumb_bob` with zeros)."""
+    return {
+        "timestamp": _time(t),
+        "frame_id": name,
+        "width": info.width,
+        "height": info.height,
+        "distortion_model": "plumb_bob",
+        "D": [0.0] * 5,
+        "K": [info.fx, 0.0, info.cx, 0.0, info.fy, info.cy, 0.0, 0.0, 1.0],
+        "R": [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+        "P": [info.fx, 0.0, info.cx, 0.0, 0.0, info.fy, info.cy, 0.0, 0.0, 0.0, 1.0, 0.0],
+    }
+
+
+MARKER_COLOR = {"r": 1.0, "g": 0.2, "b": 0.8, "a": 1.0}  # magenta: seen on the green marker and the grey scene
+
+
+def marker_message(t: float, d: Detection | None) -> dict:
+    """A detection as `foxglove.ImageAnnotations`: a circle of the blob's area around its centroid (none when
+    the marker was not found); the detection itself in the metadata."""
+    meta = [{"key": "found", "value": str(d is not None).lower()}]
+    circles = []
+    if d is not None:
+        meta += [{"key": k, "value": f"{v:.6g}"} for k, v in (("u", d.u), ("v", d.v), ("area", float(d.area)))]
+        circles.append(
+            {
+                "timestamp": _time(t),
+                "position": {"x": d.x + 0.5, "y": d.y + 0.5},  # Foxglove's origin: the top-left pixel's corner
+                "diameter": 2.0 * math.sqrt(max(float(d.area), 1.0) / math.pi),
+                "thickness": 2.0,
+                "fill_color": {"r": 0.0, "g": 0.0, "b": 0.0, "a": 0.0},
+                "outline_color": MARKER_COLOR,
+            }
+        )
+    return {"timestamp": _time(t), "circles": circles, "points": [], "texts": [], "metadata": meta}
+
+
+def joints_message(t: float, named: Iterable[tuple[str, float]]) -> dict:
+    """Joint angles in degrees as `foxglove.JointStates` (radians, as Foxglove and ROS have them)."""
+    return {"timestamp": _time(t), "joints": [{"name": n, "position": math.radians(deg)} for n, deg in named]}
+
+
 def can_message(msg: can.Message) -> dict:
     return {
         "timestamp": msg.timestamp,
@@ -282,7 +415,8 @@ class RobotTap(Closing, ABC):
 
 class RobotRecorder(RobotTap):
     """Records a robot's traffic into `out` (a McapLog): with a `session`, its cameras (and the marker in
-    each frame, with `marker`) and clock; with a `bus`, every CAN frame and the joint angles in them.
+    each frame, with `marker`: one config for every camera, or one per camera name) and clock; with a `bus`,
+    every CAN frame and the joint angles in them.
 
     Nothing is sent: cameras and the clock are plain subscribers, the bus only receives.
     """
@@ -293,26 +427,40 @@ class RobotRecorder(RobotTap):
         robot_cfg: RobotConfig,
         session: zenoh.Session | None = None,
         bus: can.BusABC | None = None,
-        marker: MarkerConfig | None = None,
+        marker: MarkerConfig | Mapping[str, MarkerConfig] | None = None,
     ):
-        self.out, self.cfg, self.marker = out, robot_cfg, marker
+        self.out, self.cfg = out, robot_cfg
+        self.markers = dict(marker) if isinstance(marker, Mapping) else dict.fromkeys(robot_cfg.cameras, marker)
         super().__init__(robot_cfg, session, bus, "confsm-record-can")
         self._clock_sub = None if session is None else session.declare_subscriber(clock_key(self.robot), self._on_tick)
 
     def _frame_cb(self, name: str) -> Callable[[Frame], None]:
         topic = f"/{image_key(self.robot, name)}"
+        base = f"/{self.robot}/cam/{name}"
+        info = CameraInfo.from_config(self.cfg.cameras[name])
 
         def on_frame(frame: Frame) -> None:
             schema, msg = frame_message(name, frame)
             self.out.write(topic, schema, frame.stamp, msg, sequence=frame.seq)
-            if self.marker is not None:
+            self.out.write(
+                f"{base}/calibration",
+                "foxglove.CameraCalibration",
+                frame.stamp,
+                calibration(name, info, frame.stamp),
+                frame.seq,
+            )
+            marker = self.markers.get(name)
+            if marker is not None:
                 from confsm.envs.vision import detect_marker
 
-                d = detect_marker(np.asarray(frame.image), self.marker)
-                m: dict[str, Any] = {"timestamp": _time(frame.stamp), "frame_id": name, "found": d is not None}
-                if d is not None:
-                    m.update(x=d.x, y=d.y, u=d.u, v=d.v, area=float(d.area))
-                self.out.write(f"/{self.robot}/cam/{name}/marker", "confsm.MarkerDetection", frame.stamp, m, frame.seq)
+                d = detect_marker(np.asarray(frame.image), marker)
+                self.out.write(
+                    f"{base}/marker",
+                    "foxglove.ImageAnnotations",
+                    frame.stamp,
+                    marker_message(frame.stamp, d),
+                    frame.seq,
+                )
 
         return on_frame
 
@@ -334,15 +482,25 @@ class RobotRecorder(RobotTap):
         self.out.write(f"/{self.robot}/can", "confsm.CanFrame", msg.timestamp, can_message(msg))
         angles = joint_angles(msg, self.joints)
         if angles and angles[1]:
-            board, named = angles
-            names, degrees = (list(x) for x in zip(*named, strict=True))
-            m = {"timestamp": msg.timestamp, "board": board, "name": names, "position": degrees}
-            self.out.write(f"/{self.robot}/joints", "confsm.JointState", msg.timestamp, m)
+            m = joints_message(msg.timestamp, angles[1])
+            self.out.write(f"/{self.robot}/joints", "foxglove.JointStates", msg.timestamp, m)
 
     def close(self) -> None:
         super().close()
         if self._clock_sub is not None:
             self._clock_sub.undeclare()
+
+
+def run_markers(exp: ExperimentConfig) -> dict[str, MarkerConfig]:
+    """camera -> the marker config an experiment's marker tasks detect in it (what a run's recording annotates)."""
+    from confsm.envs.vision import MarkerConfig
+
+    out = {}
+    for name, task in exp.tasks.items():
+        if task.state.kind == "marker":
+            marker = _config.from_dict(MarkerConfig, task.state.marker_params, path=f"tasks.{name}.state.marker_params")
+            out.update(dict.fromkeys(task.state.cameras, marker))
+    return out
 
 
 def _vec(v: np.ndarray | None) -> list[float] | None:

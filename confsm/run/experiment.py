@@ -242,9 +242,10 @@ class _Run:
             own = "" if m["task_epoch"] == line["epoch"] else f" (its epoch {m['task_epoch']})"
             self.progress.line(
                 f"epoch {line['epoch']:3d}/{self.cfg.total_epochs} {name}{own}: samples {m['samples']} "
-                f"(valid {m['valid_samples']}), S-space {m['s_space_steps']}/{m['epoch_steps']}, "
-                f"C control {m['control_confidence']:.3f} prediction {m['prediction_confidence']:.3f}, "
-                f"coverage {m['confidence_coverage']:.2f}, visited {m['visited_coverage']:.2f}"
+                f"(valid {m['valid_samples']}), S-space steps {m['s_space_steps']}/{m['epoch_steps']}, "
+                f"mean control confidence {m['control_confidence']:.3f}, "
+                f"mean prediction confidence {m['prediction_confidence']:.3f}, "
+                f"grid confidence coverage {m['confidence_coverage']:.2f}, grid coverage {m['visited_coverage']:.2f}"
                 + (f", learn {us:.0f} us/it" if us == us and us else "")
                 + f"  [{line['wall_time']:.1f} s]"
             )
@@ -278,8 +279,6 @@ def run_experiment(
     `while_running()` is entered once the run is set up and left when it ends: where the process makes its
     choices for the run (the `confsm` command freezes the collector there, `confsm.cli.frozen_gc`).
     """
-    from confsm.run.figures import write_run_figures  # matplotlib only when a run is written
-
     run = _Run(cfg, envs, out_dir, progress, evaluators, threads or FreeThreads(), robot, world)
     torch_threads = torch.get_num_threads()
     torch.set_num_threads(1)  # small matrices: threading costs more than it gives
@@ -305,7 +304,10 @@ def run_experiment(
             evals = run.evaluate(plan)
             line = run.record(plan, t1 - t0, learn_s, time.perf_counter() - t2, evals)
             run.report(line)
-        write_run_figures(run.out)
+        if cfg.figures:
+            from confsm.run.figures import write_run_figures  # matplotlib only when figures are written
+
+            write_run_figures(run.out)
         return run.metrics
     except Exception:
         if robot is not None:

@@ -3,10 +3,13 @@
 - `fig5_confidence_maps.png`: confidence maps of prediction and control at five epochs
   (0, E/4, E/2, 3E/4, E: 0, 5, 10, 15, 20 for the paper's E = 20), one row per epoch; light = confident.
 - `fig5_s_space.png`: S-space steps per epoch.
-- `confidence.png`: mean map confidence, global confidence and confidence coverage per epoch.
+- `confidence.png`: mean map confidence, global confidence, grid confidence coverage and grid coverage per epoch.
+- `heldout_<task>.png`: the held-out curves (reaching error, success, prediction error, reachable coverages)
+  against the samples taken, when the run measured them.
 `write_comparison` puts several runs side by side (the paper's four columns: prediction/active,
-control/active, prediction/passive, control/passive). Maps are drawn for 2-D states only, over the
-task's state box in its unit (pixels, image y down, for a marker; degrees for joint angles).
+control/active, prediction/passive, control/passive); there the legends name the arms (the labels given),
+a single run's name none. Maps are drawn for 2-D states only, over the task's state box in its unit
+(pixels, image y down, for a marker; degrees for joint angles). Metric names: `confsm.run.metric_names`.
 """
 
 from __future__ import annotations
@@ -22,7 +25,9 @@ import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
+from confsm.core.state_space import state_unit  # noqa: E402
 from confsm.run.folder import read_confidence, read_config, read_metrics  # noqa: E402
+from confsm.run.metric_names import NAMES  # noqa: E402
 
 
 def _load(run: Path) -> tuple[dict, list[dict], dict]:
@@ -62,7 +67,8 @@ def maps_figure(columns: list[tuple[str, dict, str, dict]]) -> Figure | None:
             continue  # not a 2-D state
         axes_of = map_axes(cfg["tasks"][task])
         for kind in ("prediction", "control"):
-            cols.append((f"{kind}\n{title}", conf[f"{task}.epochs"], conf[f"{task}.{kind}"], axes_of))
+            head = f"{kind}\n{title}" if title else kind
+            cols.append((head, conf[f"{task}.epochs"], conf[f"{task}.{kind}"], axes_of))
     if not cols:
         return None
     last = min(int(c[1][-1]) for c in cols)
@@ -107,7 +113,11 @@ def task_lines(metrics: list[dict], task: str) -> list[tuple[int, dict]]:
     return [(m["tasks"][task].get("task_epoch", m["epoch"]), m["tasks"][task]) for m in metrics if task in m["tasks"]]
 
 
-def _s_space(series: list[tuple[str, list[dict], str]], path: Path) -> Path:
+# (label, metrics lines, task): label None for a run drawn alone (its legends name curves, not the run)
+Series = tuple[str | None, list[dict], str]
+
+
+def _s_space(series: list[Series], path: Path) -> Path:
     """Fig. 5 right; with several runs, their legend right of the bars, where it hides none."""
     fig, ax = plt.subplots(figsize=(5 + 1.6 * (len(series) > 1), 3.2), layout="constrained")
     width = 0.8 / max(len(series), 1)
@@ -124,29 +134,92 @@ def _s_space(series: list[tuple[str, list[dict], str]], path: Path) -> Path:
     return save(fig, path)
 
 
-def _confidence(series: list[tuple[str, list[dict], str]], path: Path) -> Path:
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
-    for label, metrics, task in series:
+# (key, line style, marker, legend text) of the two panels of confidence.png
+_CONFIDENCE = [
+    ("control_confidence", "-", "o", f"{NAMES['control_confidence']} (map)"),
+    ("prediction_confidence", "-", "s", f"{NAMES['prediction_confidence']} (map)"),
+    ("control_confidence_global", "--", None, NAMES["control_confidence_global"]),
+]
+_COVERAGE = [
+    ("confidence_coverage", "-", "o", f"{NAMES['confidence_coverage']} (C > 0.5)"),
+    ("visited_coverage", "--", None, f"{NAMES['visited_coverage']} (a sample)"),
+]
+
+
+def confidence_figure(series: list[Series]) -> Figure:
+    """Confidence and grid coverages per epoch. One run: a colour per curve, a legend per panel; several: a
+    colour per arm and a line style per curve, one legend right of the panels naming both."""
+    several = len(series) > 1
+    fig, axes = plt.subplots(1, 2, figsize=(9 + 2.2 * several, 3.4), layout="constrained")
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, (_, metrics, task) in enumerate(series):
         lines = task_lines(metrics, task)
         eps = [e for e, _ in lines]
-
-        def get(key: str, lines: list[tuple[int, dict]] = lines) -> list:
-            return [t[key] for _, t in lines]
-
-        axes[0].plot(eps, get("control_confidence"), "-o", ms=3, label=f"control map mean {label}")
-        axes[0].plot(eps, get("prediction_confidence"), "-s", ms=3, label=f"prediction map mean {label}")
-        axes[0].plot(eps, get("control_confidence_global"), "--", label=f"control global {label}")
-        axes[1].plot(eps, get("confidence_coverage"), "-o", ms=3, label=f"control C > 0.5 {label}")
-        axes[1].plot(eps, get("visited_coverage"), "--", label=f"visited {label}")
+        for ax, curves in zip(axes, (_CONFIDENCE, _COVERAGE), strict=True):
+            for j, (key, ls, marker, text) in enumerate(curves):
+                colour = colours[(i if several else j) % len(colours)]
+                y = [t[key] for _, t in lines]
+                ax.plot(eps, y, ls=ls, marker=marker, ms=3, color=colour, label=None if several else text)
     axes[0].set_ylabel("confidence")
-    axes[1].set_ylabel("share of cells")
+    axes[1].set_ylabel("share of the grid's cells")
     for ax in axes:
         ax.set_xlabel("epoch")
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-        ax.set_ylim(0, 1)
-        ax.legend(fontsize=6)
-    fig.tight_layout()
-    return save(fig, path)
+        ax.set_ylim(0, 1.02)
+        if not several:
+            ax.legend(fontsize=7)
+    if several:
+        curves = _CONFIDENCE + _COVERAGE
+        styles = [plt.Line2D([], [], color="k", ls=ls, marker=marker, ms=3) for _, ls, marker, _ in curves]
+        arms = [plt.Line2D([], [], color=colours[i % len(colours)], lw=4) for i in range(len(series))]
+        texts = [t for *_, t in curves] + [label for label, _, _ in series]
+        fig.legend(styles + arms, texts, loc="outside right upper", fontsize=7)
+    return fig
+
+
+def metric_series(metrics: list[dict], task: str, key: str) -> tuple[np.ndarray, np.ndarray]:
+    """(samples, values) over the epochs where `key` was measured."""
+    pts = [(m["tasks"][task]["samples"], m["tasks"][task].get(key)) for m in metrics if task in m["tasks"]]
+    pts = [(x, y) for x, y in pts if y is not None]
+    return np.array([p[0] for p in pts], float), np.array([p[1] for p in pts], float)
+
+
+# (key, what its panel's y axis counts) of the held-out figure; the panel's title is the metric's name
+HELDOUT_CURVES = [
+    ("heldout_reach_error", "mean error"),
+    ("heldout_reach_success", "share of trials"),
+    ("heldout_prediction_error", "mean error"),
+    ("heldout_coverage", "share of reachable cells\nwith a sample"),
+    ("heldout_confidence_coverage", "share of reachable cells\nwith C > 0.5"),
+]
+
+
+def heldout_figure(series: list[Series], cfg: dict) -> Figure | None:
+    """Held-out metrics per evaluation against the samples taken, a line per arm; errors in the state's unit
+    (`cfg`: a run config of the task). None when no run measured any."""
+    task = series[0][2]
+    keys = [(k, y) for k, y in HELDOUT_CURVES if any(len(metric_series(m, task, k)[0]) for _, m, _ in series)]
+    if not keys:
+        return None
+    unit = state_unit(cfg, task)
+    several = len(series) > 1
+    fig, axes = plt.subplots(1, len(keys), figsize=(3.1 * len(keys) + 1.4 * several, 3.0), layout="constrained")
+    for ax, (key, ylabel) in zip(np.atleast_1d(axes), keys, strict=True):
+        for label, metrics, _ in series:
+            x, y = metric_series(metrics, task, key)
+            ax.plot(x, y, "-o", ms=3, label=label)
+        ax.set_title(NAMES[key], fontsize=9)
+        ax.set_xlabel("samples", fontsize=8)
+        ax.tick_params(labelsize=7)
+        if ylabel == "mean error":
+            ax.set_yscale("log")
+            ax.set_ylabel(f"mean error ({unit})", fontsize=8)
+        else:
+            ax.set_ylim(0, 1.02)
+            ax.set_ylabel(ylabel, fontsize=8)
+    if several:  # one entry per arm (every panel has the same lines)
+        fig.legend(*np.atleast_1d(axes)[0].get_legend_handles_labels(), loc="outside right upper", fontsize=7)
+    return fig
 
 
 def write_run_figures(run_dir: str | Path) -> list[Path]:
@@ -157,15 +230,18 @@ def write_run_figures(run_dir: str | Path) -> list[Path]:
     tasks = list(cfg["tasks"])
     for task in tasks:
         sfx = "" if len(tasks) == 1 else f"_{task}"
-        m = _maps([(cfg["name"], cfg, task, conf)], run / f"fig5_confidence_maps{sfx}.png")
+        m = _maps([("", cfg, task, conf)], run / f"fig5_confidence_maps{sfx}.png")
         out += [m] if m else []
-        out.append(_s_space([(cfg["name"], metrics, task)], run / f"fig5_s_space{sfx}.png"))
-        out.append(_confidence([(cfg["name"], metrics, task)], run / f"confidence{sfx}.png"))
+        out.append(_s_space([(None, metrics, task)], run / f"fig5_s_space{sfx}.png"))
+        out.append(save(confidence_figure([(None, metrics, task)]), run / f"confidence{sfx}.png"))
+        h = heldout_figure([(None, metrics, task)], cfg)
+        out += [save(h, run / f"heldout_{task}.png")] if h else []
     return out
 
 
 def write_comparison(runs: Mapping[str, str | Path], out_dir: str | Path, task: str | None = None) -> list[Path]:
-    """Runs side by side (e.g. {"active": dir, "passive": dir}): Fig. 5 left and right, and the confidence curves."""
+    """Runs side by side, legends naming them by their keys (the arms, e.g. {"active": dir, "passive": dir}):
+    Fig. 5 left and right, the confidence curves and the held-out curves."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     loaded = {label: _load(Path(p)) for label, p in runs.items()}
@@ -177,5 +253,7 @@ def write_comparison(runs: Mapping[str, str | Path], out_dir: str | Path, task: 
     m = _maps(cols, out_dir / "fig5_confidence_maps.png")
     out += [m] if m else []
     out.append(_s_space(series, out_dir / "fig5_s_space.png"))
-    out.append(_confidence(series, out_dir / "confidence.png"))
+    out.append(save(confidence_figure(series), out_dir / "confidence.png"))
+    h = heldout_figure(series, cols[0][1])
+    out += [save(h, out_dir / f"heldout_{task}.png")] if h else []
     return out

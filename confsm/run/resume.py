@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Any
 
 from confsm.core.learner import TaskLearner
-from confsm.core.state_space import command_box
 from confsm.core.steps import StepRecord
 from confsm.run.folder import RunFolderError
 from confsm.run.robot_watch import RobotLost
@@ -71,7 +70,7 @@ def restore(
         learner.load_state_dict(saved)
         learner.start_epoch()
         later = []
-        boxes = (learner.cfg.state_low, learner.cfg.state_high), command_box(learner.cfg.motor)
+        boxes = (learner.cfg.state_low, learner.cfg.state_high), learner.command_box()
         for rec in store.records(name):
             try:
                 check_in_boxes(rec, *boxes)

@@ -2,16 +2,18 @@
 `<robot>/alive/robot` for `confsm robot`) and the instance that token names.
 
 When the token vanishes the robot's time stops, so nothing waiting in robot time would notice for
-tens of seconds: the watch says so at once, in one line, from the liveliness callback, and cancels the
-robot client it `cancels` (`drivers.robot_client.RobotClient.cancel`): every wait in the robot's time,
-in any thread, raises `RobotLost` from then on. What follows is the experiment's `on_robot_lost`: `exit`
-(the run stops, `--resume` continues it) or `wait` (the learner reconnects when a robot side is back and
-resumes from its store).
+tens of seconds: the watch says so at once, in one line (that this learner was stopped, if it was: a process
+stopped longer than its Zenoh lease is dropped by its peers, and the robot vanishes from its view), from the
+liveliness callback, and cancels the robot client it `cancels` (`drivers.robot_client.RobotClient.cancel`):
+every wait in the robot's time, in any thread, raises `RobotLost` from then on. What follows is the
+experiment's `on_robot_lost`: `exit` (the run stops, `--resume` continues it) or `wait` (the learner
+reconnects when a robot side is back and resumes from its store).
 """
 
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -22,6 +24,9 @@ from drivers.turns import ErrorFactory
 ROBOT_SIDES = ("sim", "robot")  # the daemons that are the robot: the simulator, a real robot's side
 SAY_AFTER = 2.0  # wall s before a learner started without a robot says it is waiting for one
 EXIT_ROBOT_LOST = 3  # `confsm run|learn`'s exit status when the robot is gone (`--resume` continues)
+BEAT = 0.25  # wall s between the watch's heartbeats: a longer gap means this process did not run (SIGSTOP)
+STALLED = 2.0  # wall s without a heartbeat, with the process using next to no CPU, that count as a stop
+RECENT = 30.0  # wall s after a stop during which a lost robot is put down to it
 
 
 class RobotLost(RuntimeError):
@@ -55,7 +60,36 @@ class RobotWatch:
         self._lock = threading.Lock()  # `lost` and `_waits`: the liveliness callback runs in Zenoh's thread
         self._waits: Cancellable | None = None
         self._session = session
+        # This process's own stops (SIGSTOP, a suspended laptop): a peer that heard nothing from it for its lease
+        # dropped it, so the robot vanishes from its view although the robot may still be up.
+        self._stall: tuple[float, float] | None = None  # (when it ended, how long), monotonic s
+        self._beat = (time.monotonic(), time.process_time())
+        self._closed = threading.Event()
+        threading.Thread(target=self._heartbeat, name=f"{robot}-watch-beat", daemon=True).start()
         self._watcher = LivelinessWatcher(session, robot, self._on_change)
+
+    def _gap(self) -> tuple[float, float | None]:
+        """(now, the wall s since the last heartbeat if the process was stopped meanwhile, else None). A stopped
+        process uses no CPU; one whose heartbeat thread waited for the GIL (a JIT compile) does."""
+        (wall, cpu), now = self._beat, time.monotonic()
+        gap = now - wall
+        return now, gap if gap > STALLED and time.process_time() - cpu < 0.1 * gap else None
+
+    def _heartbeat(self) -> None:
+        while not self._closed.wait(BEAT):
+            now, stopped = self._gap()
+            if stopped is not None:
+                self._stall = (now, stopped)
+            self._beat = (now, time.process_time())
+
+    def _stopped_for(self) -> float | None:
+        """How long this process was stopped, if it was, just now or lately (seconds)."""
+        now, stopped = self._gap()
+        if stopped is not None:  # the heartbeat has not run since the stop ended
+            return stopped
+        if self._stall is not None and now - self._stall[0] < RECENT:
+            return self._stall[1]
+        return None
 
     def _up(self) -> str:
         """Which robots are up where this one was looked for (a misspelt name shows here)."""
@@ -93,9 +127,16 @@ class RobotWatch:
     def _on_change(self, daemon: str, alive: bool) -> None:
         if alive or daemon != self.daemon or self.lost.is_set():
             return
-        self.message = f"confsm: robot {self.robot} lost: {alive_key(self.robot, daemon)} vanished" + (
-            f"; {self.then}" if self.then else ""
-        )
+        key = alive_key(self.robot, daemon)
+        stopped = self._stopped_for()
+        if stopped is None:
+            why = f"{key} vanished"
+        else:
+            why = (
+                f"this learner was stopped for {stopped:.1f} s and the robot's side dropped it ({key} vanished "
+                "from its view; the robot may still be up)"
+            )
+        self.message = f"confsm: robot {self.robot} lost: {why}" + (f"; {self.then}" if self.then else "")
         with self._lock:
             self.lost.set()
             waits = self._waits
@@ -116,4 +157,5 @@ class RobotWatch:
     def close(self) -> None:
         with self._lock:
             self._waits = None  # what ends after this (an embedded robot side stopping) is not a loss
+        self._closed.set()
         self._watcher.close()

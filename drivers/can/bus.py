@@ -6,6 +6,8 @@ is all it takes to move the cards and the host onto another transport.
 
 A bus may declare fast paths for bursts (`BurstReceiver`, `BurstSender`: this project's `local` and
 `zenoh` interfaces); its users look for them once, with `isinstance`, and use `recv`/`send` on any other.
+A bus that loses or doubles frames on purpose (`faulty`) declares so (`ReportsFaults`), so that those who
+count frames for a lockstep barrier count what the wire carried.
 """
 
 from __future__ import annotations
@@ -91,6 +93,31 @@ class BurstSender(Protocol):
     delivers, for a fraction of the cost. The sender hands the messages over: it does not touch them again."""
 
     def send_many(self, msgs: Iterable[can.Message]) -> None: ...
+
+
+# What a `ReportsFaults` bus tells its watchers: "send" or "recv", the frame, copies that went on (0 lost, 2 doubled).
+FaultWatcher = Callable[[str, can.Message, int], None]
+
+
+@runtime_checkable
+class ReportsFaults(Protocol):
+    """A bus that loses or doubles frames (an emulated faulty link, `faulty`) and says which, as it happens:
+    a frame lost on its way out is not on the wire, one lost on its way in was (CAN's error frames make a
+    real loss visible to every node). A watcher runs in the thread that sent or received the frame, before
+    `send` returns or the next frame is handed out."""
+
+    def watch_faults(self, watcher: FaultWatcher) -> None: ...
+
+    def unwatch_faults(self, watcher: FaultWatcher) -> None: ...
+
+
+def watch_faults(bus: can.BusABC, watcher: FaultWatcher) -> Callable[[], None]:
+    """Let `watcher` hear of the frames `bus` loses or doubles (a `ReportsFaults` bus; others lose none);
+    returns what stops it."""
+    if not isinstance(bus, ReportsFaults):
+        return lambda: None
+    bus.watch_faults(watcher)
+    return lambda: bus.unwatch_faults(watcher)
 
 
 class DequeReceiver:

@@ -17,13 +17,17 @@ Behaviour (the parts of real firmware this project needs):
 - SET_MIN/MAX_POSITION narrow the limits, never beyond the configured ones; the reference is
   clamped to the configured limits on every tick, so no frame can drive a joint past them;
 - guards: every move is capped at the joint's `max_speed` (a POSITION_MOVE or VELOCITY_MOVE asking
-  more gets it, counted in `guards`), and a driven joint whose measured angle leaves the configured
-  limits by more than `overtravel` degrees faults (Fault.OVERTRAVEL, hw-fault mode: it stops);
+  more gets it, counted in `guards`), and a joint whose measured angle leaves the configured limits by
+  more than `overtravel` degrees faults in any mode, idle included (Fault.OVERTRAVEL, hw-fault mode: it
+  stops);
 - POSITION broadcast every 5 ms, STATUS on change (at most once per tick) and every 5 s,
   both as SET_BCAST_POLICY enables (default both);
 - a malformed frame addressed to the board is counted (STATUS d7, saturating at 255, plus
   `errors` by kind) and otherwise ignored; well-formed commands the current mode does not
-  accept are counted in `ignored`.
+  accept are counted in `ignored`;
+- a command padded with zeros to the longest command's length (protocol.COMMAND_LENGTH, the DBC's
+  message length: what cantools encodes) acts as the short one and is counted in `padded`, as real
+  ECUs take it; nonzero padding is malformed.
 The backend's set point is written on every tick while an axis is driven (position or
 velocity mode) and never while it is idle or faulted.
 """
@@ -52,10 +56,10 @@ _INT32 = (-(2**31), 2**31 - 1)
 _POSITION_BIT = p.policy_bit(p.Periodic.POSITION)
 _STATUS_BIT = p.policy_bit(p.Periodic.STATUS)
 _SETTABLE_MODES = frozenset({p.ControlMode.IDLE, p.ControlMode.POSITION, p.ControlMode.VELOCITY})
-_DRIVEN_MODES = frozenset({p.ControlMode.POSITION, p.ControlMode.VELOCITY})
 _STILL_MODES = frozenset({p.ControlMode.IDLE, p.ControlMode.HW_FAULT})
 _EARLY = 1e-7  # s: a still card is due this much before its next broadcast (its own tick decides on time)
 _POSITION, _VELOCITY = p.ControlMode.POSITION, p.ControlMode.VELOCITY  # looked up every ms
+_HW_FAULT = p.ControlMode.HW_FAULT
 # p.encode_position's payload without its per-frame checks (the ticks are saturated to int32 here).
 _POSITION_PACK = struct.Struct("<" + "".join(c for _, c in p.PERIODIC[p.Periodic.POSITION].fields)).pack
 
@@ -261,6 +265,7 @@ class MotorCard:
         self.can_status = 0
         self.tx_errors = 0
         self.rx_errors = 0
+        self.padded = 0  # well-formed commands that came padded with zeros (protocol.COMMAND_LENGTH)
         self.errors: collections.Counter[str] = collections.Counter()  # malformed frames by kind
         self.guards: collections.Counter[str] = collections.Counter()  # speed_capped, overtravel
         self.ignored: collections.Counter[str] = collections.Counter()  # valid commands not accepted now
@@ -322,6 +327,7 @@ class MotorCard:
         except p.ProtocolError as e:
             self._malformed(e.kind)
             return []
+        self.padded += req.padded
         if values is None:
             return []
         return [p.encode_reply(self.address, req.cmd, req.joint, dst=req.src, **values)]
@@ -409,7 +415,8 @@ class MotorCard:
                 exact = ax.backend.read_position() * ax.tpd  # unrounded: a speed from whole ticks is too coarse
                 t = round(exact)  # _sat(exact, _INT32), inlined: 200 broadcasts per robot second
                 ticks[ch] = _INT32[0] if t < _INT32[0] else _INT32[1] if t > _INT32[1] else t
-                if not ax.travel_lo <= exact <= ax.travel_hi and ax.mode in _DRIVEN_MODES:
+                # Every mode, idle included: a joint let go mid-move coasts (the guard a real card has).
+                if not ax.travel_lo <= exact <= ax.travel_hi and ax.mode != _HW_FAULT:
                     self._overtravel(ch, ax, exact)
                 sample = ax.sample
                 if sample is not None and now > sample[0]:
@@ -486,6 +493,7 @@ class MotorCard:
             "can_status": self.can_status,
             "tx_errors": self.tx_errors,
             "rx_errors": self.rx_errors,
+            "padded": self.padded,
             "errors": dict(self.errors),
             "guards": dict(self.guards),
             "ignored": dict(self.ignored),
@@ -503,6 +511,7 @@ class MotorCard:
             ax.set_state(axes[ch])
         self.policy, self.can_status = state["policy"], state["can_status"]
         self.tx_errors, self.rx_errors = state["tx_errors"], state["rx_errors"]
+        self.padded = state.get("padded", 0)  # a snapshot from before padded commands were counted has none
         self.errors = collections.Counter(state["errors"])
         self.guards = collections.Counter(state["guards"])
         self.ignored = collections.Counter(state["ignored"])

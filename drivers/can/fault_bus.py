@@ -23,7 +23,8 @@ traffic):
 
 Held frames keep their timestamps. A held outgoing frame is sent by a background thread when due;
 `shutdown` sends those still held before it shuts the wrapped bus down. What the bus did is counted
-in `stats` (`stats.send`, `stats.recv`).
+in `stats` (`stats.send`, `stats.recv`); who counts frames (a lockstep world and its clients) hears of
+each frame lost or doubled as it happens (`drivers.can.bus.ReportsFaults`).
 """
 
 from __future__ import annotations
@@ -37,11 +38,13 @@ import os
 import random
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import can
+
+from drivers.can.bus import BurstSender, FaultWatcher, rx_empty, waiting_frames
 
 log = logging.getLogger(__name__)
 
@@ -254,6 +257,26 @@ class FaultBus(can.BusABC):
         self._rx_lock = threading.Lock()
         self._rx_held: list[tuple[float, int, can.Message]] = []
         self._rx_last_due = 0.0
+        self._watchers: list[FaultWatcher] = []
+        # The wrapped bus's burst fast paths, looked up once (a Protocol isinstance costs microseconds); this bus
+        # receives in bursts only where the wrapped one does (a method set to None is not there for `isinstance`).
+        self._wrapped_send_many = self.wrapped.send_many if isinstance(self.wrapped, BurstSender) else None
+        self._wrapped_rx_empty = rx_empty(self.wrapped)
+        self._wrapped_waiting = waiting_frames(self.wrapped)
+        if self._wrapped_rx_empty is None or self._wrapped_waiting is None:
+            self.rx_empty = self.take_waiting = None  # type: ignore[assignment]
+
+    def watch_faults(self, watcher: FaultWatcher) -> None:
+        """`watcher(direction, frame, copies)` for each frame lost (0 copies) or doubled (2), from the thread
+        that sent or received it (`drivers.can.bus.ReportsFaults`)."""
+        self._watchers = [*self._watchers, watcher]  # copy on write: senders iterate unlocked
+
+    def unwatch_faults(self, watcher: FaultWatcher) -> None:
+        self._watchers = [w for w in self._watchers if w != watcher]
+
+    def _tell(self, direction: str, msg: can.Message, copies: int) -> None:
+        for watcher in self._watchers:
+            watcher(direction, msg, copies)
 
     @staticmethod
     def _wrapped_config(channel: Any, wrapped: Mapping[str, Any] | None, kwargs: dict[str, Any]) -> dict[str, Any]:
@@ -283,18 +306,40 @@ class FaultBus(can.BusABC):
         if faults is None:
             self.wrapped.send(msg, timeout)
             return
+
+        def one_by_one(frames: list[can.Message]) -> None:
+            for out in frames:
+                self.wrapped.send(out, timeout)
+
         with self._tx_cond:
-            now = time.monotonic()
-            for due, out in faults.apply(msg, now):
+            self._through_faults(faults, (msg,), one_by_one)
+
+    def _through_faults(
+        self, faults: _Faults, msgs: Iterable[can.Message], send: Callable[[list[can.Message]], None]
+    ) -> None:
+        """`msgs` through the send faults (lock held): what passes at once goes to `send`, in order; a held frame
+        to the heap of `_send_held` (the frames before it sent first, so that order is kept)."""
+        now = time.monotonic()
+        ready: list[can.Message] = []
+        for msg in msgs:
+            outs = faults.apply(msg, now)
+            if len(outs) != 1:
+                self._tell("send", msg, len(outs))
+            for due, out in outs:
                 if not self.reorder:
                     due = max(due, self._tx_last_due)
                     self._tx_last_due = due
                 if due <= now and (self.reorder or not self._tx_held):
-                    self.wrapped.send(out, timeout)
-                else:
-                    heapq.heappush(self._tx_held, (due, next(self._order), out))
-                    self._start_tx_thread()
-                    self._tx_cond.notify()
+                    ready.append(out)
+                    continue
+                if ready:
+                    send(ready)
+                    ready = []
+                heapq.heappush(self._tx_held, (due, next(self._order), out))
+                self._start_tx_thread()
+                self._tx_cond.notify()
+        if ready:
+            send(ready)
 
     def _start_tx_thread(self) -> None:
         if self._tx_thread is None:
@@ -346,11 +391,51 @@ class FaultBus(can.BusABC):
 
     def _take_in(self, faults: _Faults, msg: can.Message) -> None:
         with self._rx_lock:
-            for due, out in faults.apply(msg, time.monotonic()):
+            outs = faults.apply(msg, time.monotonic())
+            if len(outs) != 1:
+                self._tell("recv", msg, len(outs))
+            for due, out in outs:
                 if not self.reorder:
                     due = max(due, self._rx_last_due)
                     self._rx_last_due = due
                 heapq.heappush(self._rx_held, (due, next(self._order), out))
+
+    # ------------------------------------------------------------------ bursts (`drivers.can.bus`)
+    def send_many(self, msgs: Iterable[can.Message]) -> None:
+        """A burst in order, each frame through the faults as `send` takes it: what passes at once goes on in
+        one call of the wrapped bus's `send_many` where it declares one (`BurstSender`)."""
+        faults, send_many = self._faults.get("send"), self._wrapped_send_many
+        if send_many is None:
+            for msg in msgs:
+                self.send(msg)
+            return
+        if self._is_shutdown:
+            raise can.CanOperationError("faulty: send on a bus that is shut down")
+        if faults is None:
+            send_many(msgs)
+            return
+        with self._tx_cond:
+            self._through_faults(faults, msgs, send_many)
+
+    def rx_empty(self) -> bool:
+        """Whether no frame waits (False, "call `recv`", where a frame is held)."""
+        return not self._rx_held and self._wrapped_rx_empty()
+
+    def take_waiting(self, n: int) -> list[can.Message]:
+        """Up to `n` frames that are due, each received frame through the faults, without blocking: what `n`
+        calls of `recv(0)` give (only where the wrapped bus declares `take_waiting`, `BurstReceiver`)."""
+        take, faults = self._wrapped_waiting, self._faults.get("recv")
+        if faults is None:
+            return take(n)
+        for msg in take(n):
+            self._take_in(faults, msg)
+        out: list[can.Message] = []
+        now = time.monotonic()
+        with self._rx_lock:
+            held = self._rx_held
+            while held and held[0][0] <= now and len(out) < n:
+                out.append(heapq.heappop(held)[2])
+        return out
 
     # ------------------------------------------------------------------ the rest
     @property

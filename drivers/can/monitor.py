@@ -7,9 +7,11 @@ drivers/can/icub_mc.dbc gives the polling messages their longest command's lengt
 `cantools monitor` reports every shorter frame as "N bytes too short" (cantools checks the length
 before it decodes; cantools issue #401). This is cantools' own monitor (its screen, keys and
 options) with one rule added for multiplexed messages: a frame is as long as its command, i.e. it
-ends where the last signal of its multiplexer branch ends (the DBC's little-endian layout). A frame
-of exactly that length is padded to the message's length and decoded by cantools as before; a frame
-of any other length is a decode error naming both lengths. Other messages are cantools' business.
+ends where the last signal of its multiplexer branch ends (the DBC's little-endian layout), or is
+zero-padded to the message's length (as cantools encodes it; a board takes it). A frame of exactly
+that length is padded to the message's length and decoded by cantools as before; a frame of any
+other length, or padded with nonzero bytes, is a decode error naming both lengths. Other messages
+are cantools' business.
 """
 
 from __future__ import annotations
@@ -47,7 +49,7 @@ class Monitor(monitor.Monitor):
             return super().try_update_message(raw_message)
         data = bytes(raw_message.data)
         length = frame_length(message, data)
-        if len(data) != length:
+        if len(data) != length and (len(data) != message.length or any(data[length:])):
             if self._basetime is None:
                 self._basetime = raw_message.timestamp
             error = f"{len(data)} bytes, its command has {length}"

@@ -29,9 +29,13 @@ Nothing is taken on trust (a frame can be lost, delayed, duplicated or corrupted
   POSITION_MOVE again (`move_retries` times); then `MotionNotConfirmed` (or `JointFault` if the
   board reports one);
 - two boards answering to one address (POSITION broadcasts of one board at more than
-  ADDRESS_CONFLICT_RATE times the broadcast rate) raise `AddressConflict` from the API calls;
+  ADDRESS_CONFLICT_RATE times the broadcast rate) raise `AddressConflict` from the API calls until
+  a RATE_WINDOW of the board's broadcasts comes at its own rate again (the second sender gone);
 - `open()` sets the broadcast policy back to POSITION + STATUS, whatever a previous user or a
   storm of bad frames left.
+A `guard` (drivers/claims.py: this client's claim of the part) is asked before every frame that
+commands a board; one that raises `NotCommander` leaves the part read-only: encoders, status and
+queries work, and `open()` sends neither limits nor broadcast policy.
 The counts of what was retried are in `retried` (by kind).
 """
 
@@ -50,7 +54,7 @@ import can
 import numpy as np
 
 from drivers.can import protocol as p
-from drivers.can.bus import rx_empty, waiting_frames
+from drivers.can.bus import rx_empty, waiting_frames, watch_faults
 from drivers.can.config import JointConfig
 from drivers.clock import ClockTimeout, RobotTime, WallClock
 
@@ -63,6 +67,13 @@ ADDRESS_CONFLICT_RATE = 1.6  # broadcasts above this many times the board's rate
 MAX_UNCOUNTED = 64  # frames from the boards the host processed before its clocks hear of them, at most
 # Held while a bus's one listener is found or made, and while the last part leaving it stops its notifier.
 _attach_lock = threading.Lock()
+# What a read-only client may still send: queries (their replies change nothing on the board).
+QUERIES = frozenset(
+    {p.Cmd.GET_CONTROL_MODE, p.Cmd.MOTION_DONE, p.Cmd.GET_ENCODER_POSITION, p.Cmd.GET_ERROR_STATUS}
+    | {p.Cmd.GET_FIRMWARE_VERSION}
+)
+# The clock that counted the frame this thread is sending: a bus that loses or doubles it says so within `send`.
+_sending = threading.local()
 
 
 class MotionControlError(RuntimeError):
@@ -100,6 +111,14 @@ class MotionTimeout(MotionNotConfirmed):
 
 class AddressConflict(MotionControlError):
     """POSITION broadcasts of one board come from two senders (two boards set to one address)."""
+
+
+class NotCommander(MotionControlError):
+    """Another client holds the part's command interface: this one is read-only (the message is the whole line)."""
+
+    def __init__(self, part: str, line: str):
+        super().__init__(part, None, line)
+        self.args = (line,)
 
 
 class CommandRateWarning(RuntimeWarning):
@@ -153,6 +172,9 @@ class _BusListener(can.Listener):
         self._waiting = waiting_frames(bus)
         self._rx_empty = rx_empty(bus)
         self._uncounted: list[float] = []  # stamps of the boards' frames taken but not yet counted
+        self._doubled: list[float] = []  # stamps of boards' frames the bus doubled: the second copy is not counted
+        self.lost: Counter[tuple[int, int]] = Counter()  # queries and replies the bus said it lost, by reply key
+        self._unwatch = watch_faults(bus, self._on_fault)
         self.notifier = can.Notifier(bus, [], timeout=0.05)
         self.notifier.add_listener(self)  # once `notifier` is set: on_error uses it
 
@@ -181,6 +203,27 @@ class _BusListener(can.Listener):
             self.listeners = [x for x in self.listeners if x != listener]
             if not self.listeners:
                 self.notifier.stop(5.0)
+                self._unwatch()
+
+    def _on_fault(self, direction: str, msg: can.Message, copies: int) -> None:
+        """A frame the bus lost or doubled: the lockstep counts follow what the wire carried. A lost frame
+        from a board counts as taken (it was on the wire); a lost or doubled frame of ours corrects the
+        count of the clock that sent it. A query or its reply lost (`lost`) ends the wait for that reply at once."""
+        if direction == "send":
+            clock = getattr(_sending, "clock", None)
+            if clock is not None:
+                clock.count(sent=copies - 1)
+        else:
+            stamps = p.board_stamps((msg,))
+            if copies == 0:  # from the notifier's thread, the frames before it taken: count it now
+                self._uncounted += stamps
+                self._count()
+            else:
+                self._doubled += stamps
+        if copies == 0 and (key := _reply_key_of(msg)) is not None:
+            self.lost[key] += 1
+            for clock in self.clocks:
+                clock.notify()
 
     def on_message_received(self, msg: can.Message) -> None:
         chunk = [msg]
@@ -194,18 +237,37 @@ class _BusListener(can.Listener):
                 listener(chunk)
             except Exception:  # one part's bug must not deafen the others
                 log.exception("CAN listener failed on %d frame(s) from %s", len(chunk), chunk[0])
-        uncounted = self._uncounted
-        uncounted += p.board_stamps(chunk)
-        if uncounted and (self._rx_empty is None or len(uncounted) >= MAX_UNCOUNTED or self._rx_empty()):
-            self._uncounted = []
-            for clock in self.clocks:
-                clock.count(received=uncounted)
+        stamps = p.board_stamps(chunk)
+        if self._doubled:
+            for i in range(len(stamps) - 1, -1, -1):
+                if stamps[i] in self._doubled:
+                    self._doubled.remove(stamps[i])
+                    del stamps[i]
+        self._uncounted += stamps
+        if self._uncounted and (self._rx_empty is None or len(self._uncounted) >= MAX_UNCOUNTED or self._rx_empty()):
+            self._count()
+
+    def _count(self) -> None:
+        uncounted, self._uncounted = self._uncounted, []
+        for clock in self.clocks:
+            clock.count(received=uncounted)
 
     def on_error(self, exc: Exception) -> None:
         """The bus was shut down under us: stop receiving (the next attach on this bus starts afresh)."""
         if not self.notifier.stopped:
             log.error("CAN receiver stopped: %s", exc)
         self.notifier.stop(0.0)  # from the receiving thread itself: do not wait for it
+
+
+def _reply_key_of(msg: can.Message) -> tuple[int, int] | None:
+    """Where the reply to a query, or the reply itself, is counted (`MotionControl._reply_key`): (board, data[0])
+    of a polling frame to or from a board; None for any other frame."""
+    if not p.standard(msg) or not msg.data:
+        return None
+    cls, src, dst = p.parse_id(msg.arbitration_id)
+    if cls != p.MsgClass.POLLING_MC:
+        return None
+    return (dst if src == p.HOST else src), msg.data[0]
 
 
 class MotionControl:
@@ -251,6 +313,7 @@ class MotionControl:
         self._rate: dict[int, list[float]] = {}  # board -> stamps of its recent POSITION broadcasts
         self._last_bcast: dict[int, tuple[float, int, int]] = {}
         self.address_conflicts: Counter[int] = Counter()  # board -> times two senders were seen
+        self._conflicted: set[int] = set()  # boards whose latest complete rate window had two senders
         # The latest POSITION broadcast per joint: plain lists of floats, written 200 times per robot second
         # per board (numpy scalars cost more there); readers take numpy copies.
         self._pos = [math.nan] * n
@@ -272,6 +335,7 @@ class MotionControl:
         self._cond = threading.Condition(self._mutex)
         self._reader: _BusListener | None = None
         self._opened_at = 0.0  # robot time
+        self.guard: Callable[[], None] | None = None  # raises NotCommander where this client may not command
 
     # ------------------------------------------------------------ life cycle
 
@@ -284,7 +348,12 @@ class MotionControl:
             self._rate.clear()
             self._last_bcast.clear()
             self.address_conflicts.clear()
+            self._conflicted.clear()
         self._reader = _BusListener.attach(self.bus, self._on_frames, self.clock)
+        try:
+            self._may_command()
+        except NotCommander:
+            return self  # read-only: the boards' limits and policy are their commander's
         try:
             for i, j in enumerate(self.joints):
                 lo, hi = p.limit_ticks(j.min, j.max, j.ticks_per_deg)
@@ -383,6 +452,7 @@ class MotionControl:
             return
         if len(win) > ADDRESS_CONFLICT_RATE * RATE_WINDOW / p.POSITION_PERIOD:
             self.address_conflicts[board] += 1
+            self._conflicted.add(board)
             log.error(
                 "%s: %d POSITION broadcasts of board %d in %.3f s (one board sends %d): two boards at address %d?",
                 self.part,
@@ -392,6 +462,10 @@ class MotionControl:
                 round(RATE_WINDOW / p.POSITION_PERIOD),
                 board,
             )
+        elif board in self._conflicted:
+            # A whole window at one board's rate: the second sender is gone, the API serves this board again.
+            self._conflicted.discard(board)
+            log.warning("%s: board %d broadcasts at its own rate again: address conflict over", self.part, board)
         win.clear()
 
     def _on_status(self, board: int, status: p.Status) -> None:
@@ -421,13 +495,27 @@ class MotionControl:
 
     def _send_frame(self, joint: str | None, msg: can.Message) -> None:
         msg.timestamp = self.clock.now()
+        # Counted before it goes (a count announced meanwhile may be ahead of the wire, never behind it); a bus
+        # that loses or doubles it corrects the count from within `send` (`_BusListener._on_fault`).
+        self.clock.count(sent=1)
+        _sending.clock = self.clock
         try:
             self.bus.send(msg)
         except can.CanError as e:
+            self.clock.count(sent=-1)
             raise MotionControlError(self.part, joint, f"send failed: {e}") from e
-        self.clock.count(sent=1)
+        finally:
+            _sending.clock = None
+
+    def _may_command(self) -> None:
+        """Raise NotCommander where the guard says another client commands this part; called before a
+        command changes what the host expects of the joints, and by every command frame."""
+        if self.guard is not None:
+            self.guard()
 
     def _send(self, i: int, cmd: p.Cmd, **values: int) -> None:
+        if cmd not in QUERIES:
+            self._may_command()
         j = self.joints[i]
         self._send_frame(j.name, p.encode_request(j.board, cmd, j.channel, **values))
 
@@ -445,6 +533,7 @@ class MotionControl:
         keys = [self._reply_key(i, cmd) for i in idx]
         with self._cond:
             seen = [self._replies.get(k, (0, None))[0] for k in keys]
+        lost = self._reader.lost if self._reader is not None else Counter()
 
         def missing() -> list[int]:
             with self._cond:
@@ -460,14 +549,20 @@ class MotionControl:
         for attempt in range(self.retries + 1):
             if attempt:
                 self.retried[cmd.name] += len(pending)
+            lost0 = [lost[k] for k in keys]
             for n in pending:
                 self._send(idx[n], cmd)
             left = deadline - time.monotonic()
             if attempt == 0 and self.clock.lockstep:
-                # A lockstep world answers at the current robot time and would run on to any `until`:
-                # wait for the answer there (a share of reply_timeout), then back off in robot time.
+                # A lockstep world answers at the current robot time and would run on to any `until`: wait
+                # for the answers there (a share of reply_timeout; a query or reply the bus says it lost is not
+                # waited for), then back off in robot time: a lost frame costs one `retry_after`.
+                def answered(lost0: list[int] = lost0) -> bool:
+                    gone = [n for n in missing() if lost[keys[n]] == lost0[n]]
+                    return not gone
+
                 if left > 0:
-                    self.clock.wait_for(lambda: not missing(), min(left, self.reply_timeout / (self.retries + 1)))
+                    self.clock.wait_for(answered, min(left, self.reply_timeout / (self.retries + 1)))
             elif left > 0:
                 # At least `wait` robot seconds and `wait` wall seconds: an unpaced simulator's robot time
                 # runs far ahead of the bus, a paused one behind it.
@@ -479,7 +574,8 @@ class MotionControl:
             pending = missing()
             if not pending or left <= 0:
                 break
-            wait *= 2
+            if attempt or not self.clock.lockstep:  # after a lockstep hold the first wait in robot time is `wait`
+                wait *= 2
         if pending:
             j = self.joints[idx[pending[0]]]
             tries = f" (asked {attempt + 1} times)" if attempt else ""
@@ -493,7 +589,7 @@ class MotionControl:
 
     def _check_conflicts(self, idx: list[int]) -> None:
         with self._cond:
-            conflict = [i for i in idx if self.address_conflicts[self.joints[i].board]]
+            conflict = [i for i in idx if self.joints[i].board in self._conflicted]
         if conflict:
             j = self.joints[conflict[0]]
             raise AddressConflict(
@@ -600,6 +696,7 @@ class MotionControl:
         ):
             raise ValueError(f"{self.part}: {len(idx)} finite targets within the 32-bit tick range, got {targets}")
         self._check_faults(idx)
+        self._may_command()
         lo, hi = self._min[idx], self._max[idx]
         for i, outside in zip(idx, (targets < lo) | (targets > hi), strict=True):
             if outside:
@@ -634,6 +731,7 @@ class MotionControl:
         if speeds.shape != (len(idx),) or not np.all(np.isfinite(speeds)) or acc < 0:
             raise ValueError(f"{self.part}: {len(idx)} finite speeds and acc >= 0, got {speeds}, {acc}")
         self._check_faults(idx)
+        self._may_command()
         self._targets[idx] = np.nan  # nothing to confirm in velocity mode
         for i, v in zip(idx, speeds, strict=True):
             tpd = self.joints[i].ticks_per_deg
@@ -767,6 +865,7 @@ class MotionControl:
     def stop(self, joints: Joints = None) -> None:
         """Halt the joints where their trajectories are now."""
         idx = self._indices(joints)
+        self._may_command()
         self._targets[idx] = np.nan  # the stop is the target now: nothing to confirm
         for i in idx:
             self._send(i, p.Cmd.STOP_TRAJECTORY)

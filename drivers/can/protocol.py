@@ -9,7 +9,9 @@ destination and echoing `data[0]`.
 The byte layouts live in one table (`COMMANDS`, `PERIODIC`, `DISCOVERY_REPLY`): the
 encoders, the decoders and `tools/gen_dbc.py` (which writes `icub_mc.dbc`) all read it,
 so the DBC cannot drift from the code. Frames are exactly as long as their layout:
-a frame of another length is malformed.
+a frame of another length is malformed, with one exception: a board takes a polling command
+padded with zeros to `COMMAND_LENGTH` (the DBC message's length: what cantools encodes), as many
+real ECUs do, and counts it as padded; nonzero padding is malformed.
 
 Where the notes leave a layout open (GET_ERROR_STATUS, GET_FIRMWARE_VERSION replies,
 the board type code, VELOCITY_MOVE units) this module fixes one and says so below.
@@ -244,8 +246,20 @@ COMMANDS: dict[Cmd, CommandLayout] = {
     ),
 }
 
+# The longest command's length, the DBC's MC_CMD length: a board also takes a shorter command zero-padded to it.
+COMMAND_LENGTH = max(spec.request.length for spec in COMMANDS.values())
+
 SPEED_UNIT = 10.0  # ticks/s per count of a speed field (ticks/s^2 per count of VELOCITY_MOVE acc)
 _FIELD16 = (-(2**15), 2**15 - 1)
+
+# Physical unit and scale (unit per count) of the fields that have one, by field name: the DBC's units.
+# Positions are encoder ticks; degrees are ticks / the joint's `ticks_per_deg` (robot config), per joint.
+FIELD_UNITS: dict[str, tuple[str, float]] = {
+    **dict.fromkeys(("target", "ticks", "ticks0", "ticks1"), ("ticks", 1)),
+    **dict.fromkeys(("speed", "vel"), ("ticks/s", SPEED_UNIT)),
+    "acc": ("ticks/s^2", SPEED_UNIT),
+    **dict.fromkeys(("tx_errors", "rx_errors"), ("frames", 1)),
+}
 
 
 def speed_ticks(field: int) -> float:
@@ -354,6 +368,7 @@ class Polling:
     joint: int  # 0 or 1: the channel on the board
     cmd: Cmd
     values: dict[str, int]
+    padded: bool = False  # a command padded with zeros past its layout (see COMMAND_LENGTH)
 
     @property
     def head(self) -> int:
@@ -406,11 +421,18 @@ def _decode_polling(msg: can.Message, reply: bool) -> Polling:
     layout = COMMANDS[cmd].reply if reply else COMMANDS[cmd].request
     if layout is None:
         raise ProtocolError("unexpected_reply", f"{cmd.name} has no reply")
-    return Polling(src, dst, joint, cmd, layout.unpack(data))
+    padded = not reply and len(data) == COMMAND_LENGTH > layout.length
+    if padded:
+        if any(data[layout.length :]):
+            pad = bytes(data[layout.length :]).hex()
+            raise ProtocolError("bad_padding", f"{cmd.name}: padding {pad} past its {layout.length} bytes is not zeros")
+        data = data[: layout.length]
+    return Polling(src, dst, joint, cmd, layout.unpack(data), padded)
 
 
 def decode_request(msg: can.Message) -> Polling:
-    """A polling command as a board receives it; ProtocolError if malformed."""
+    """A polling command as a board receives it, zero padding to COMMAND_LENGTH allowed; ProtocolError if
+    malformed."""
     return _decode_polling(msg, reply=False)
 
 

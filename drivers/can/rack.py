@@ -18,7 +18,7 @@ from collections.abc import Callable, Iterable
 import can
 
 from drivers.can import protocol as p
-from drivers.can.bus import BurstSender, rx_empty
+from drivers.can.bus import BurstSender, rx_empty, watch_faults
 from drivers.can.card import CONTROL_PERIOD, MotorCard
 
 log = logging.getLogger(__name__)
@@ -51,8 +51,12 @@ class CardRack:
         self._rx_empty = rx_empty(bus)
         # One call per tick (or lockstep burst) where the bus declares it.
         self._send_many = bus.send_many if isinstance(bus, BurstSender) else None
+        # What the wire carried (a lockstep world's barrier counts on them): a frame the bus lost on its way
+        # out was not sent, one lost on its way in was received (`drivers.can.bus.ReportsFaults`).
         self.frames_received = 0
         self.frames_sent = 0
+        self.frames_lost = 0  # frames the bus lost, either way
+        watch_faults(bus, self._on_fault)
         self._held: list[tuple[MotorCard, can.Message]] | None = None  # `hold`: frames kept until `flush`
         self._by_address: dict[int, MotorCard] = {}
         for c in self.cards:
@@ -64,6 +68,13 @@ class CardRack:
         self._stop = threading.Event()
         self.skipped_ticks = 0  # real-time ticks dropped because the loop fell too far behind
         self.error: BaseException | None = None  # what ended the real-time thread, if anything
+
+    def _on_fault(self, direction: str, msg: can.Message, copies: int) -> None:
+        self.frames_lost += copies == 0
+        if direction == "send":
+            self.frames_sent += copies - 1  # counted once after `send`
+        else:
+            self.frames_received += 1 - copies  # each copy handed out is counted
 
     def call_soon(self, fn: Callable[[], None]) -> None:
         """Run `fn` in the rack's thread at the start of the next tick (thread-safe)."""
