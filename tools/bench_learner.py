@@ -125,7 +125,8 @@ def main() -> None:
         print(
             f"{arm:12s} wall {wall:5.1f} s (learning {learn:4.1f} s, {us:.1f} us/it), "
             f"C control {last['control_confidence']:.3f} prediction {last['prediction_confidence']:.3f}, "
-            f"coverage C>0.5 {last['confidence_coverage']:.2f}, visited {last['visited_coverage']:.2f}, "
+            f"grid confidence coverage {last['confidence_coverage']:.2f}, "
+            f"grid coverage {last['visited_coverage']:.2f}, "
             f"S-space per epoch {s_space}"
         )
         runs[arm] = run
