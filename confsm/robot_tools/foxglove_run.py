@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from confsm.robot_tools.record import run_markers
-from confsm.robot_tools.view import confidence_grids
+from confsm.robot_tools.view import confidence_grids, samples_after
 from drivers.camera import Frame
 from drivers.foxglove_live import FoxgloveLive
 from drivers.outlets import FoxgloveConfig
@@ -83,19 +83,7 @@ class RunLive(Closing):
     def poll(self) -> int:
         """Take in the steps stored since the last poll and publish each task's map as it stands (also with no
         new step: a client that subscribes later sees it within a period); returns how many steps were new."""
-        if self.path.exists():
-            db = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True)
-            try:
-                rows = db.execute(
-                    "SELECT rowid, task, time, cell, c_control FROM samples WHERE rowid > ? ORDER BY rowid",
-                    (self.last,),
-                ).fetchall()
-            except sqlite3.OperationalError:  # no table yet
-                rows = []
-            finally:
-                db.close()
-        else:
-            rows = []
+        rows = samples_after(self.path, "task, time, cell, c_control", self.last)
         for rowid, task, t, cell, c in rows:
             self.last = rowid
             m = self.maps.get(task)

@@ -125,6 +125,20 @@ class RobotView(RobotTap):
                 self.counts["joints"] += 1
 
 
+def samples_after(path: Path, columns: str, last: int) -> list[tuple]:
+    """(rowid, *columns) of the rows of a run's sample store after rowid `last`, in order: a run tailed while it
+    writes (none before the store or its table exists)."""
+    if not path.exists():
+        return []
+    db = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+    try:
+        return db.execute(f"SELECT rowid, {columns} FROM samples WHERE rowid > ? ORDER BY rowid", (last,)).fetchall()
+    except sqlite3.OperationalError:  # no table yet
+        return []
+    finally:
+        db.close()
+
+
 class RunView:
     """Follows a run folder's sample store (read only) and logs each new step: the confidence map of its
     task (rebuilt from the stored per-cell confidences), its mode and confidence. `poll()` logs what is
@@ -157,19 +171,7 @@ class RunView:
     def poll(self) -> int:
         import rerun as rr
 
-        if not self.path.exists():
-            return 0
-        db = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True)
-        try:
-            rows = db.execute(
-                "SELECT rowid, task, epoch, step, time, mode, cell, c_control, s FROM samples WHERE rowid > ? "
-                "ORDER BY rowid",
-                (self.last,),
-            ).fetchall()
-        except sqlite3.OperationalError:  # no table yet
-            rows = []
-        finally:
-            db.close()
+        rows = samples_after(self.path, "task, epoch, step, time, mode, cell, c_control, s", self.last)
         for rowid, task, epoch, step, t, mode, cell, c, s in rows:
             self.last = rowid
             self.rec.set_time(TIMELINE, timestamp=t)
