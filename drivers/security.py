@@ -18,6 +18,8 @@ A robot YAML's top-level `security:` section (all of it optional, off by default
              subscribe: [can, camera, clock, liveliness]}
           - {users: [learner], hosts: [learner], publish: [can, liveliness],
              subscribe: [can, camera, clock, liveliness]}
+          - {users: [learner2], publish: ["can:3,4", liveliness],   # commands boards 3 and 4 only
+             subscribe: [can, camera, clock, liveliness]}
 
 Paths are relative to the YAML file's folder. `load_robot` resolves the section into a `Security`
 and hands it to every Zenoh session the robot config opens: `RobotConfig.zenoh` (cameras, clock,
@@ -27,7 +29,11 @@ with a `ConfigError` naming the file, the field and what was expected.
 
 Key groups in a grant: `can` is `can/<channel>/**`, `camera` `<robot>/cam/**`, `clock`
 `<robot>/clock`, `liveliness` `<robot>/alive/**`; anything else with a `/` is a Zenoh key
-expression. `publish` lets the subject put (and delete), answer queries and declare liveliness
+expression. `can:3,4` (publish only) is part of the bus: the host's frames to boards 3 and 4
+(`can/<channel>/frames/*/0/3`, ..., the keys `drivers/can/zenoh_bus.py` puts them on): a learner granted a
+part's boards commands that part and no other, and cannot speak as a board (forge its broadcasts or replies);
+a card rack's grant is `can`. Subscribe to `can` to read the bus (a bus subscribes to all of it).
+`publish` lets the subject put (and delete), answer queries and declare liveliness
 tokens there; `subscribe` lets it subscribe, query and watch liveliness there. Subjects: `users`
 (user/password names: known to the session that accepted the link) and `hosts` (certificate
 common names: known at both ends of a TLS link, at the listener's end only with mTLS).
@@ -48,6 +54,7 @@ from pathlib import Path
 from typing import Any
 
 from drivers import config
+from drivers.can.protocol import BOARD_ADDRESSES, HOST
 
 KEY_GROUPS = {
     "can": "can/{channel}/**",
@@ -58,6 +65,7 @@ KEY_GROUPS = {
 # Zenoh ACL messages: what a producer sends (`PRODUCE`) and what a consumer sends (`CONSUME`).
 PRODUCE = ["put", "delete", "declare_queryable", "reply", "liveliness_token"]
 CONSUME = ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"]
+BOARDS_GROUP = "can:"  # `can:3,4`: the host's frames to those boards
 TLS_KEY = "transport/link/tls"
 _TLS_ENDPOINT = "a tcp/ or tls/ endpoint (security.tls makes tcp/ into tls/)"
 
@@ -94,6 +102,18 @@ class AuthConfig:
             raise ValueError("user next to password/password_file")
 
 
+def board_list(key: str) -> list[int]:
+    """The boards of a `can:3,4` key group; ValueError saying what is expected."""
+    try:
+        boards = [int(b) for b in key[len(BOARDS_GROUP) :].split(",")]
+    except ValueError:
+        boards = []
+    if not boards or any(b not in BOARD_ADDRESSES for b in boards):
+        lo, hi = BOARD_ADDRESSES[0], BOARD_ADDRESSES[-1]
+        raise ValueError(f"{BOARDS_GROUP}<board>[,<board>...] with board addresses {lo}-{hi} (not {key!r})")
+    return boards
+
+
 @dataclass
 class GrantConfig:
     """What `users` (user/password names) and `hosts` (certificate common names) may do."""
@@ -108,8 +128,13 @@ class GrantConfig:
             raise ValueError("users and/or hosts to grant rights to")
         if not self.publish and not self.subscribe:
             raise ValueError("publish and/or subscribe keys")
+        for key in self.subscribe:
+            if key.startswith(BOARDS_GROUP):
+                raise ValueError(f"{key!r} in publish only (subscribe to can: a bus subscribes to the whole channel)")
         for key in (*self.publish, *self.subscribe):
-            if key not in KEY_GROUPS and ("/" not in key or not key.strip() or " " in key):
+            if key.startswith(BOARDS_GROUP):
+                board_list(key)
+            elif key not in KEY_GROUPS and ("/" not in key or not key.strip() or " " in key):
                 groups = ", ".join(KEY_GROUPS)
                 raise ValueError(f"key groups ({groups}) or key expressions with '/' (not {key!r})")
 
@@ -204,7 +229,16 @@ class Security:
     def keys(self, names: list[str]) -> list[str]:
         robot = self.robot or "*"
         channel = self.can_channel or "*"
-        return [KEY_GROUPS[n].format(robot=robot, channel=channel) if n in KEY_GROUPS else n for n in names]
+        out: list[str] = []
+        for n in names:
+            if n.startswith(BOARDS_GROUP):
+                frames = f"can/{channel}/frames"
+                for b in board_list(n):
+                    out.append(f"{frames}/*/{HOST:x}/{b:x}")
+                out.append(f"can/{channel}/sync/**")  # each bus's drain queryable (zenoh_bus.sync_key)
+            else:
+                out.append(KEY_GROUPS[n].format(robot=robot, channel=channel) if n in KEY_GROUPS else n)
+        return list(dict.fromkeys(out))
 
     def acl(self) -> dict[str, Any]:
         """The Zenoh `access_control` config of this section's ACL."""
@@ -228,10 +262,11 @@ class Security:
                 ids.append(f"grant{i}-hosts")
             mine = []
             if g.publish:
-                keys = self.keys(g.publish)
-                # the subject's data comes in; our interest in it (subscribers, queries) goes out to it
-                mine.append(rule(f"grant{i}-publish-in", "ingress", PRODUCE, keys))
-                mine.append(rule(f"grant{i}-publish-out", "egress", CONSUME, keys))
+                # the subject's data comes in; our interest in it (subscribers, queries) goes out to it: for
+                # some boards' keys, the bus's one subscriber to the whole channel (a rule holds what it includes)
+                interest = ["can" if n.startswith(BOARDS_GROUP) else n for n in g.publish]
+                mine.append(rule(f"grant{i}-publish-in", "ingress", PRODUCE, self.keys(g.publish)))
+                mine.append(rule(f"grant{i}-publish-out", "egress", CONSUME, self.keys(interest)))
             if g.subscribe:
                 keys = self.keys(g.subscribe)
                 mine.append(rule(f"grant{i}-subscribe-in", "ingress", CONSUME, keys))

@@ -130,6 +130,7 @@ def _session(cfg, out, resume=False, at=None):
     run_experiment(cfg, envs, out, resume=resume, progress=False, world=world)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["lp_goal_babbling", "motor_babbling", "active_goal_babbling"])
 def test_a_baseline_run_interrupted_and_resumed_is_the_same_run(tmp_path, mode):
     # A baseline commands whole-posture displacements (beyond the U-space box a resume checks the store

@@ -129,6 +129,7 @@ def test_host_reports_and_validates_targets(virtual_rig):
         assert mc.outside_limits == {"j0": 1, "j1": 1}
 
 
+@pytest.mark.slow
 def test_one_clamp_on_the_card_the_host_sends_targets_as_asked(virtual_rig):
     """The card owns the limits: the POSITION_MOVE on the bus carries the target beyond the limit, the
     host counts it, and the joint stops at the limit (the board's SET_MAX_POSITION)."""

@@ -18,6 +18,7 @@ from drivers.can.motion_control import MotionControl
 DBC = ROOT / "drivers" / "can" / "icub_mc.dbc"
 
 
+@pytest.mark.slow
 def test_can_logger_on_zenoh_records_card_broadcasts_that_the_dbc_decodes_like_the_code(tmp_path):
     bus_cfg = {"interface": "zenoh", "channel": free_zenoh_channel("log")}
     server = CardServer(tmp_path, bus_cfg, CONTRACT_JOINTS).start()

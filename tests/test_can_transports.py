@@ -231,6 +231,7 @@ def test_endpoints_and_zenoh_config_join_buses_explicitly(channel):
     assert ZenohBus._load_config("{}").get_json("scouting/multicast/enabled") == "false"
 
 
+@pytest.mark.slow
 def test_a_foreign_program_on_the_rendezvous_port_is_a_named_error(channel):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

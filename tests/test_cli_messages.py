@@ -30,6 +30,7 @@ def samples(run: Path) -> list:
         db.close()
 
 
+@pytest.mark.slow
 def test_a_run_says_something_within_2_s_and_reports_the_heldout_evaluation(tmp_path):
     out = tmp_path / "run"
     p = confsm("run", str(PLANAR), "--out", str(out), *QUICK)
@@ -55,6 +56,7 @@ def test_the_first_line_comes_before_the_heavy_imports():
     assert done.returncode == 0, done.stderr
 
 
+@pytest.mark.slow
 def test_a_run_folder_config_repeats_the_run_from_anywhere(tmp_path):
     first = tmp_path / "first"
     p = confsm("run", str(PLANAR), "--out", str(first), *QUICK, "--set", "seed=3")
@@ -97,6 +99,7 @@ def test_the_robot_config_beside_a_run_holds_every_override(tmp_path):
     assert back.sim["realtime_factor"] == "max" and back.sim["sync"] == "lockstep"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("command", [["-m", "sim_bridge.daemon"], ["-m", "confsm.cli", "sim"]])
 def test_the_simulator_logs_learners_connecting_and_leaving(command, tmp_path):
     from drivers.liveliness import declare_alive
@@ -140,6 +143,7 @@ def one_line_exit_2(args: list[str], names: str) -> str:
     return last
 
 
+@pytest.mark.slow
 def test_a_resume_refuses_a_wrong_or_damaged_checkpoint_or_store_before_writing(tmp_path):
     """Old code: epoch 1's checkpoint copied over epoch 2's was taken, metrics.jsonl rewritten from it; a
     damaged checkpoint or database gave a traceback."""

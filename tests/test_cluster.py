@@ -109,6 +109,7 @@ def _steps(store: Path) -> list[tuple[int, int]]:
         con.close()
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_compare_on_a_local_cluster_survives_a_killed_worker(experiment, cluster):
     out = experiment.parent / "out"
@@ -151,6 +152,7 @@ def test_compare_on_a_local_cluster_survives_a_killed_worker(experiment, cluster
     print(f"4 runs on the 2-worker cluster, one worker killed: {took:.1f} s")
 
 
+@pytest.mark.slow
 def test_open_executor_takes_any_concurrent_futures_executor(experiment, tmp_path):
     spec = RunSpec(
         "passive", 0, experiment, ["epochs=1", "steps_per_epoch=3", "iterations=10"], tmp_path / "r", tmp_path / "l"

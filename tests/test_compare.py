@@ -106,6 +106,7 @@ def comparison(tmp_path_factory):
     return base, exp, arms, res, log
 
 
+@pytest.mark.slow
 def test_comparison_writes_curves_thresholds_and_tests(comparison):
     base, _, _, res, log = comparison
     out = base / "out"
@@ -138,6 +139,7 @@ def test_comparison_writes_curves_thresholds_and_tests(comparison):
     assert (out / "report" / "report.md").exists() and (out / "report" / "fig5_confidence_maps.png").exists()
 
 
+@pytest.mark.slow
 def test_comparison_keeps_finished_runs(comparison):
     base, exp, arms, res, _ = comparison
     log = []
@@ -161,6 +163,7 @@ class _FlakyRunner(InProcessRunner):
         super().run(spec)
 
 
+@pytest.mark.slow
 def test_a_failed_run_is_retried_then_reported(tmp_path):
     exp = tmp_path / "planar.yaml"
     shutil.copy(PLANAR, exp)
@@ -182,6 +185,7 @@ def test_a_failed_run_is_retried_then_reported(tmp_path):
     assert "## Failed runs" in (tmp_path / "out" / "compare.md").read_text()
 
 
+@pytest.mark.slow
 def test_run_states(tmp_path, comparison):
     base = comparison[0]
     done = base / "out" / "runs" / "passive" / "seed_0"
@@ -195,6 +199,7 @@ def test_run_states(tmp_path, comparison):
     assert RunSpec("passive", 0, PLANAR, TINY, killed, tmp_path / "log").state() == "partial"
 
 
+@pytest.mark.slow
 def test_cli_runner_runs_confsm_run_in_a_subprocess(tmp_path):
     spec = RunSpec("passive", 4, PLANAR, ["epochs=2", "steps_per_epoch=5", "iterations=20"], tmp_path / "r",
                    tmp_path / "logs" / "r.log")  # fmt: skip
@@ -207,6 +212,7 @@ def test_cli_runner_runs_confsm_run_in_a_subprocess(tmp_path):
     assert "seed: 4" in cfg
 
 
+@pytest.mark.slow
 def test_cli_runner_builds_held_out_sets(tmp_path):
     exp = tmp_path / "planar.yaml"
     shutil.copy(PLANAR, exp)
@@ -233,6 +239,7 @@ def _processes_mentioning(text: str) -> list[int]:
     return found
 
 
+@pytest.mark.slow
 def test_sigterm_kills_the_runs_in_flight(tmp_path):
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "confsm.cli", "compare", str(PLANAR), "--arms", "passive,literal", "--seeds", "2",

@@ -103,6 +103,7 @@ def lockstep_world(sync: str = "lockstep"):
     return robot, session, SimBridge(robot, session=session).start()
 
 
+@pytest.mark.slow
 def test_a_world_loop_that_dies_takes_its_token_at_once():
     robot, session, bridge = lockstep_world()
     failed, gone = threading.Event(), threading.Event()

@@ -356,6 +356,7 @@ def cli_values(line: str) -> tuple[str, dict[str, tuple[str, str | None]]]:
     return found[1], {name: (*value.split(" ", 1), None)[:2] for name, value in pairs}
 
 
+@pytest.mark.slow
 def test_cantools_decode_command_line_reads_a_host_session_log(db, host_session, tmp_path):
     """The cantools command line on a candump log (python-can's writer) of a host session: with --no-strict,
     every frame, short polling frames included, decodes to protocol.py's values in the DBC's units; strict, every

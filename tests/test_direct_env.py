@@ -55,6 +55,7 @@ def test_direct_moves_the_marker_as_the_hal_does():
     assert np.allclose(np.diff(times), 1.0, atol=1e-3)
 
 
+@pytest.mark.slow
 def test_confsm_run_on_the_direct_environment_completes(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "confsm.cli", "run", str(JAMES), "--out", str(out)]

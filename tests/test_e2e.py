@@ -61,6 +61,7 @@ def rows(store: Path) -> list[tuple]:
     return store_rows(store, "task, epoch, step, time, s, s_next, u")
 
 
+@pytest.mark.slow
 def test_confsm_run_embedded_james_writes_store_metrics_and_figures(tmp_path):
     out = tmp_path / "run"
     log = finish(confsm("run", str(JAMES), "--out", str(out), "--set=epochs=2", *SMALL))
@@ -77,6 +78,7 @@ def test_confsm_run_embedded_james_writes_store_metrics_and_figures(tmp_path):
     assert (out / "config.yaml").exists() and list((out / "checkpoints").glob("*.pt"))
 
 
+@pytest.mark.slow
 def test_confsm_run_embedded_icub_learns_fixation_then_reaching(tmp_path):
     """The paper's order through the HAL: reaching's steps come after all of fixation's."""
     out = tmp_path / "run"
@@ -100,6 +102,7 @@ def test_confsm_run_embedded_icub_learns_fixation_then_reaching(tmp_path):
     assert "heldout_reach_error" in lines[-1]["tasks"]["reaching"]
 
 
+@pytest.mark.slow
 def test_learn_daemon_sigkilled_mid_epoch_resumes_without_losing_a_sample(tmp_path):
     channel = f"e2e{uuid.uuid4().hex[:8]}"
     endpoint = free_tcp_endpoint()

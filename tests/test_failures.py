@@ -71,6 +71,7 @@ EXTRA_CASES = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("module", "extra", "args"),
     EXTRA_CASES,
@@ -115,6 +116,7 @@ FILE_CASES = [  # (the command, the start of its one line), given the test's tmp
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "case", FILE_CASES, ids=["replay-missing", "replay-junk", "report-missing", "report-no-run", "compare-arm-file",
                              "compare-arm-name", "run-missing"]
@@ -125,6 +127,7 @@ def test_a_missing_or_wrong_file_is_one_line_naming_it(tmp_path, case):
     assert not (tmp_path / "cmp").exists() and not (tmp_path / "run").exists()
 
 
+@pytest.mark.slow
 def test_record_with_no_robot_up_fails_naming_where_it_listened(tmp_path):
     out = tmp_path / "x.mcap"
     sets = free()
@@ -152,6 +155,7 @@ def test_a_learner_that_gives_up_on_its_robot_names_the_robots_up(session):
     )
 
 
+@pytest.mark.slow
 def test_a_learner_waiting_for_a_misspelt_robot_names_the_robot_up(tmp_path):
     port = int(free_tcp_endpoint().rsplit(":", 1)[1])
     robot = [
@@ -206,6 +210,7 @@ def test_a_replay_onto_a_port_in_use_is_one_line_naming_it(tmp_path):
     )
 
 
+@pytest.mark.slow
 def test_a_full_disk_is_one_line_and_keeps_every_stored_step(tmp_path):
     """The file-size limit stands in for a full disk (the sample store's write fails): one line naming the store,
     exit 2, and every step committed before it still readable."""

@@ -144,6 +144,7 @@ def test_a_websocket_client_reads_every_channel_of_a_live_james(tmp_path_factory
     assert epoch <= tick["time"] <= now + 1
 
 
+@pytest.mark.slow
 def test_a_runs_live_server_annotates_the_marker_and_shows_the_confidence_map(tmp_path, tmp_path_factory):
     """`confsm run/learn --foxglove PORT`'s server (confsm/robot_tools/foxglove_run.py) on a live James and a store
     with two steps: the marker circled where `detect_marker` finds it, the confidence map as an image."""

@@ -49,6 +49,7 @@ def _run(overrides=(), n=300):
     return lr, WorkspaceEvaluator(cfg, {"reach": env})(lr, env, 1)
 
 
+@pytest.mark.slow
 def test_confidence_switches_to_s_space_where_the_model_knows_the_arm():
     lr, _ = _run(n=300)
     assert lr.control.values.max() > 0.5  # C rose where the forward model's error is small
@@ -57,6 +58,7 @@ def test_confidence_switches_to_s_space_where_the_model_knows_the_arm():
     assert lr.epoch_stats["s_space"] == 0
 
 
+@pytest.mark.slow
 def test_it_beats_goal_babbling_at_300_samples_on_a_seed():
     _, mine = _run(n=300)
     cfg = load_experiment(

@@ -173,6 +173,7 @@ def test_lost_position_move_is_sent_again_and_the_move_confirmed(rack, channel):
         lossy.shutdown()
 
 
+@pytest.mark.slow
 def test_a_move_that_never_arrives_raises_motion_not_confirmed(rack, channel):
     bus = can.Bus(interface="virtual", channel=channel)
     lossy = Lossy(bus, drop_sent=is_cmd(p.Cmd.POSITION_MOVE, channel=0, board=1))
@@ -244,6 +245,7 @@ def _faulty(channel: str, drop: float, seed: int) -> FaultBus:
     return FaultBus(wrapped={"interface": "virtual", "channel": channel}, drop=drop, seed=seed)
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::drivers.can.motion_control.CommandRateWarning")
 def test_100_moves_at_2_percent_loss_complete_and_none_is_done_off_target(rack, channel):
     """Old code: 96 of 100 moves raised ReplyTimeout (one lost reply was fatal)."""
@@ -265,6 +267,7 @@ def test_100_moves_at_2_percent_loss_complete_and_none_is_done_off_target(rack, 
         bus.shutdown()
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::drivers.can.motion_control.CommandRateWarning")
 def test_moves_at_20_percent_loss_confirm_or_fail_with_one_error(rack, channel):
     """Old code: 20 of 50 moves were reported done 1.3-68.6 deg from their targets."""
@@ -400,6 +403,7 @@ def _nothing_wrong_stored(rows: list[dict]) -> None:
         assert bool(r["valid"]) == (r["s"] is not None and r["s_next"] is not None), r
 
 
+@pytest.mark.slow
 def test_embedded_james_run_completes_at_2_percent_loss_and_stores_no_unconfirmed_step_as_valid(tmp_path):
     """`confsm run` with the robot's bus behind `faulty` (2 % of every frame either side sends lost; the
     simulator free-running: lockstep has its own test below)."""
@@ -440,6 +444,7 @@ def test_embedded_james_run_in_lockstep_at_2_percent_loss_completes_and_one_faul
     print(f"embedded 2% loss (lockstep): completed twice, {valid} of {len(rows)} steps valid, the same samples")
 
 
+@pytest.mark.slow
 def test_embedded_james_run_at_20_percent_loss_completes_with_unconfirmed_steps_invalid_or_stops_in_one_line(tmp_path):
     """20 % of the frames either side sends lost: the run either completes, every step whose motion was not
     confirmed stored invalid and said in its output, or stops with one `confsm:` line (exit 2 or 3, no
@@ -467,6 +472,7 @@ def test_embedded_james_run_at_20_percent_loss_completes_with_unconfirmed_steps_
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sync", ["free", "lockstep"])
 def test_embedded_james_run_with_10_percent_of_camera_frames_dropped_completes_and_stores_nothing_wrong(
     tmp_path, sync: str
@@ -494,6 +500,7 @@ def test_embedded_james_run_with_10_percent_of_camera_frames_dropped_completes_a
 # ---------------------------------------------------------------- issue 25 point 2: one commander per part
 
 
+@pytest.mark.slow
 def test_an_address_conflict_clears_once_the_forged_broadcasts_stop():
     """A second sender of board 2's POSITION broadcasts, for a while: the API refuses board 2 during it and
     serves it again within a bounded robot time after it stops (the old code refused it until re-opened)."""

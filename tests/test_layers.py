@@ -46,6 +46,7 @@ def test_static_imports_follow_the_rule(package):
     assert not bad, bad
 
 
+@pytest.mark.slow
 def test_importing_confsm_loads_no_simulator():
     """At run time too: every confsm module (sub-packages too) imports without pulling in mujoco or sim_bridge."""
     mods = module_names("confsm")

@@ -36,6 +36,7 @@ def two_task_config(**top):
     return _config.from_dict(ExperimentConfig, data, source=str(PLANAR))
 
 
+@pytest.mark.slow
 def test_run_writes_store_metrics_checkpoints_and_figures(tmp_path):
     cfg = two_task_config(epochs=3, steps_per_epoch=8, iterations=100)
     calls = []
@@ -76,6 +77,7 @@ def test_run_writes_store_metrics_checkpoints_and_figures(tmp_path):
         run_experiment(cfg, make_planar_envs(cfg), run, progress=False)
 
 
+@pytest.mark.slow
 def test_replaying_stored_steps_gives_back_the_confidence_exactly(tmp_path):
     cfg = load_experiment(PLANAR, ["epochs=2", "steps_per_epoch=15", "iterations=300"])
     run_experiment(cfg, make_planar_envs(cfg), tmp_path, progress=False)
@@ -239,6 +241,7 @@ def staged_config(waiting: str):
     return _config.from_dict(ExperimentConfig, data, source=str(PLANAR))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("waiting", ["hold", "babble"])
 def test_stages_learn_in_turn_while_the_earlier_task_serves(tmp_path, waiting):
     cfg = staged_config(waiting)
@@ -323,6 +326,7 @@ def _drive(cfg, n, seed=3, learn_every=0):
     return env, lr
 
 
+@pytest.mark.slow
 def test_posture_context_models_train_on_the_postures():
     cfg = load_experiment(ARM7, ["tasks.reach.network.context=posture"])
     _, lr = _drive(cfg, 40)
@@ -364,6 +368,7 @@ def test_best_arm7_variant_explores_in_episodes_and_scores_by_prediction():
     assert np.median(errors) < 0.08
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("field, value, why", [("s", "[NaN, 3.0]", "not finite"), ("u", "[1e308, 0.0]", "outside")])
 def test_a_resume_refuses_a_stored_row_no_step_of_this_run_could_give(tmp_path, field, value, why):
     """A row written by another hand after the last checkpoint (NaN, or finite and absurd) is refused in one
@@ -388,6 +393,7 @@ def test_a_resume_refuses_a_stored_row_no_step_of_this_run_could_give(tmp_path, 
         run_experiment(cfg2, make_planar_envs(cfg2), tmp_path, resume=True, progress=False)
 
 
+@pytest.mark.slow
 def test_a_run_whose_fits_keep_diverging_stops_and_says_why(tmp_path):
     """At a rate where every fit diverges (weights left unchanged), the run stops after
     `network.diverged_fits_stop` epochs in a row, naming the task, instead of storing samples for nothing."""

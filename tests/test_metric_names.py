@@ -41,6 +41,7 @@ def run(tmp_path_factory):
     return cfg, out, [x for x in lines if x.startswith("epoch")]
 
 
+@pytest.mark.slow
 def test_the_epoch_line_names_grid_coverages_and_mean_confidences(run):
     _, _, lines = run
     assert len(lines) == 3  # epochs 0, 1, 2
@@ -50,6 +51,7 @@ def test_the_epoch_line_names_grid_coverages_and_mean_confidences(run):
         assert not any(word in unnamed(line) for line in lines), word
 
 
+@pytest.mark.slow
 def test_the_summary_names_the_reachable_coverage_and_the_runs_s_space_share(run):
     cfg, out, _ = run
     text = "\n".join(summary_lines(cfg, out))
@@ -59,6 +61,7 @@ def test_the_summary_names_the_reachable_coverage_and_the_runs_s_space_share(run
         assert word not in unnamed(text), word
 
 
+@pytest.mark.slow
 def test_the_report_names_every_metric_of_its_table(run):
     _, out, _ = run
     text = write_report([out]).read_text()

@@ -163,6 +163,7 @@ def test_heldout_round_trip_and_default_path(tmp_path, planar):
         np.testing.assert_array_equal(getattr(back, k), getattr(ho, k))
 
 
+@pytest.mark.slow
 def test_evaluator_writes_metrics_every_epoch(tmp_path):
     cfg = load_experiment(PLANAR, ["epochs=2", "steps_per_epoch=15", "iterations=300"])
     heldouts = build_heldouts(cfg, make_planar_envs(load_experiment(PLANAR, ["seed=99"])))

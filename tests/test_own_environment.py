@@ -162,6 +162,7 @@ def test_the_transition_declares_every_field_an_option_reads():
     assert tr.q is None and tr.q_next is None and tr.unconfirmed is None
 
 
+@pytest.mark.slow
 def test_the_posture_options_run_on_a_plain_transition(arm, tmp_path):
     over = [*TINY, "epochs=2", "tasks.reach.network.context=posture", "tasks.reach.exploration.memory_start=true"]
     exp = load_experiment(arm, [*over, "tasks.reach.exploration.episode_steps=4", "tasks.reach.evaluation.kind=[]"])

@@ -40,6 +40,7 @@ def test_a_name_is_a_shipped_config_and_a_path_is_taken_as_it_is(tmp_path, monke
         resolve("jmes_active", "experiment")
 
 
+@pytest.mark.slow
 def test_confsm_run_by_name_from_an_empty_folder(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     sets = ["--set", "epochs=1", "--set", "steps_per_epoch=5", "--set", "iterations=20"]

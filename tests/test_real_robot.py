@@ -129,6 +129,7 @@ def test_a_camera_source_that_does_not_open_fails_at_start(tmp_path):
         session.close()
 
 
+@pytest.mark.slow
 def test_confsm_learn_runs_james_against_a_real_robot_side_with_only_a_robot_yaml(tmp_path):
     video = tmp_path / "marker.avi"
     write_marker_video(video)

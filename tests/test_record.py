@@ -81,6 +81,7 @@ def official(schema: str, msg: dict):
     return fm.ImageAnnotations(timestamp=ts(msg["timestamp"]), circles=circles, points=[], texts=[], metadata=meta)
 
 
+@pytest.mark.slow
 def test_a_simulated_james_recorded_for_two_seconds_reads_back(tmp_path, tmp_path_factory):
     out = tmp_path / "james.mcap"
     with simulated_james("rec", tmp_path_factory.mktemp("models")) as (bridge, cfg, session, bus):
@@ -186,6 +187,7 @@ def test_a_recording_replays_into_a_camera_subscriber_and_a_can_bus(tmp_path):
     assert [p.decode_position(m)[1] for m in got] == [100 * i for i in range(5)]
 
 
+@pytest.mark.slow
 def test_a_run_with_record_and_view_writes_its_steps(tmp_path):
     """`confsm run --record FILE.mcap --view --view-save FILE.rrd` on the planar arm: the steps in both."""
     import subprocess

@@ -54,6 +54,7 @@ def _png(path: Path) -> np.ndarray:
     return img
 
 
+@pytest.mark.slow
 def test_single_run_report(planar_runs):
     report = write_report([planar_runs["active"]])
     run = planar_runs["active"]
@@ -73,6 +74,7 @@ def test_single_run_report(planar_runs):
     assert "| planar_active | reach | 3 | 36 |" in text
 
 
+@pytest.mark.slow
 def test_fig9_confidence_replays_the_runs_global_confidence(planar_runs):
     run = Run(planar_runs["active"])
     d = run.store_series("reach")
@@ -82,6 +84,7 @@ def test_fig9_confidence_replays_the_runs_global_confidence(planar_runs):
         assert d["confidence"][k - 1] == pytest.approx(m["tasks"]["reach"]["control_confidence_global"], abs=1e-12)
 
 
+@pytest.mark.slow
 def test_side_by_side_report(planar_runs, tmp_path):
     out = tmp_path / "cmp"
     assert report_main([str(planar_runs["active"]), str(planar_runs["passive"]), "--out", str(out),
@@ -102,6 +105,7 @@ def test_report_argument_errors(planar_runs):
         write_report([planar_runs["active"]], labels=["a", "b"])
 
 
+@pytest.mark.slow
 def test_icub_like_report_draws_both_views_and_both_tasks(tmp_path):
     overrides = ["epochs=2", "steps_per_epoch=6", "iterations=100", "tasks.fixation.steps_per_epoch=15"]
     cfg = load_experiment(ICUB, overrides)
@@ -172,6 +176,7 @@ def test_fig9_legend_fits_the_figure_and_covers_no_panel(planar_runs, arms):
     assert titles == (["reach (K = 12)"] if len(arms) == 1 else [f"reach, {a} (K = 12)" for a in arms])
 
 
+@pytest.mark.slow
 def test_a_run_draws_its_heldout_curves_and_its_legends_name_no_run(planar_runs, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(planar_runs["active"], run)

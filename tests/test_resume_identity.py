@@ -143,6 +143,7 @@ def reference(tmp_path_factory) -> Path:
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("stop", "stored", "again"),
     [
@@ -167,6 +168,7 @@ def test_a_planar_run_interrupted_and_resumed_with_its_world_is_the_same_run(
     assert metrics(out) == metrics(reference)
 
 
+@pytest.mark.slow
 def test_a_run_of_two_task_threads_interrupted_mid_epoch_is_the_same_run(tmp_path, capsys):
     cfg = two_tasks()
     session(cfg, tmp_path / "reference", resume=False)

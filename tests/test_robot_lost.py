@@ -166,6 +166,7 @@ def test_the_watch_cancels_the_waits_in_the_time_of_a_robot_that_vanished(sessio
         peer.close()
 
 
+@pytest.mark.slow
 def test_a_learner_without_a_robot_says_so_in_one_line(tmp_path):
     robot = ["can.bus.interface=zenoh", f"can.bus.channel=none{uuid.uuid4().hex[:8]}"]
     robot += [f"zenoh.listen=[{free_tcp_endpoint()}]"]

@@ -105,6 +105,7 @@ def wait(cond, timeout: float = 20.0) -> bool:
     return cond()
 
 
+@pytest.mark.slow
 def test_an_independent_ros2_client_sees_joints_images_clock_and_moves_a_joint(client, tmp_path_factory):
     from zenoh_ros2_sdk import ROS2Publisher, ROS2Subscriber
 

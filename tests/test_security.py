@@ -419,6 +419,7 @@ def section_file(site: Path, name: str, section: dict) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_sessions_without_the_credentials_cannot_connect_publish_or_subscribe(site, robot_side):
     robot, learner = robot_side
     robot_ep = robot.zenoh.listen[0]
@@ -477,6 +478,7 @@ def test_sessions_without_the_credentials_cannot_connect_publish_or_subscribe(si
         rs.close()
 
 
+@pytest.mark.slow
 def test_a_bus_without_the_credentials_cannot_join_a_secure_rendezvous(site, robot_side):
     robot, _ = robot_side
     ch = free_zenoh_channel("rdv")
@@ -563,6 +565,7 @@ def test_the_acl_keeps_an_authenticated_user_off_the_can_key(site, robot_side):
 # ---------------------------------------------------------------- a router
 
 
+@pytest.mark.slow
 def test_a_router_with_the_robot_security_routes_the_authorised_and_refuses_the_rest(site, robot_side):
     robot, learner = robot_side
     router_ep = free_tcp_endpoint()

@@ -170,6 +170,7 @@ def james(model_cache):
             yield sim, bus, session, mc, eye
 
 
+@pytest.mark.slow
 def test_motion_control_moves_a_simulated_joint(james):
     sim, bus, session, mc, eye = james
     joints = ["r_shoulder_pitch", "r_shoulder_yaw"]
@@ -181,6 +182,7 @@ def test_motion_control_moves_a_simulated_joint(james):
     np.testing.assert_allclose(mc.encoders(["r_shoulder_roll", "r_elbow"])[0], [20.0, 60.0], atol=TOL)
 
 
+@pytest.mark.slow
 def test_targets_beyond_the_limits_stop_at_the_limits(james):
     sim, bus, session, mc, eye = james
     pitch = sim.cfg.can.joint("r_shoulder_pitch")
@@ -200,6 +202,7 @@ def test_targets_beyond_the_limits_stop_at_the_limits(james):
     np.testing.assert_allclose(settled(mc, ["r_shoulder_pitch", "r_shoulder_yaw"]), [pitch.min, yaw.max], atol=TOL)
 
 
+@pytest.mark.slow
 def test_marker_moves_the_expected_way_when_the_shoulder_moves(james):
     sim, bus, session, mc, eye = james
     joints = ["r_shoulder_pitch", "r_shoulder_yaw"]
@@ -229,11 +232,13 @@ def test_the_sim_declares_liveliness_and_publishes_its_clock(james):
         assert reached(clock.now(), t0 + 0.2)
 
 
+@pytest.mark.slow
 def test_the_daemon_exits_cleanly_on_sigint(model_cache):
     sim = SimProcess("james", model_cache, "sim.realtime_factor=1.0").start()
     assert sim.stop(signal.SIGINT) == 0, sim.output()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("override", "says"),
     [("sim.realtime_factor=fast", "sim.realtime_factor"), ("can.bus.interface=no_such_bus", "no_such_bus")],
@@ -292,6 +297,7 @@ def eye_geometry(cfg, tilt: float, marker: np.ndarray | None = None) -> tuple[fl
         return az["l"] - az["r"], float(np.linalg.norm(hand - centre))
 
 
+@pytest.mark.slow
 def test_icub_eyes_verge_on_the_hand(model_cache):
     """Closed loop on the image error through MotionControl on the head: both views centre the marker."""
     with robot_side("icub", model_cache, "sim.realtime_factor=1.0") as (sim, bus, session):

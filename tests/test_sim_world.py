@@ -40,6 +40,7 @@ def settle(world: World, ms: int) -> None:
         world.step_ms()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(ROBOTS))
 def test_model_has_the_configured_joints_and_cameras(name, model_cache):
     with make_world(name, model_cache) as w:
@@ -105,6 +106,7 @@ def test_icub_eyes_do_not_see_the_inside_of_their_head(model_cache):
         assert np.array_equal(seen, w.render("left"))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["icub", "james"])
 def test_frustum_culling_leaves_every_frame_bit_identical(name, model_cache):
     """Across random poses of every joint, the culled frame equals MuJoCo's own unculled render to the bit,
@@ -226,6 +228,7 @@ def test_a_camera_can_be_mounted_on_the_other_eye(model_cache):
         assert not np.array_equal(w.render("cyclops"), w.render("right"))
 
 
+@pytest.mark.slow
 def test_icub_model_is_cached_per_build_inputs(tmp_path):
     first = make_world("icub", str(tmp_path))
     first.close()

@@ -98,11 +98,12 @@ def free_robot(channel: str, prefix: str = "") -> list[str]:
     return [a for s in sets for a in ("--set", prefix + s)]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("sig", "sigint_ignored"),
     [
         pytest.param(signal.SIGINT, False, id="sigint"),
-        pytest.param(signal.SIGINT, True, id="sigint-background-job", marks=pytest.mark.slow),  # and its resume
+        pytest.param(signal.SIGINT, True, id="sigint-background-job"),  # and its resume
         pytest.param(signal.SIGTERM, False, id="sigterm"),
     ],
 )
@@ -138,6 +139,7 @@ def test_a_run_stops_on_a_signal_in_one_line_naming_what_is_stored_and_resumes(
         assert after == [(e, s) for e in (1, 2) for s in range(30)]
 
 
+@pytest.mark.slow
 def test_a_learner_waiting_for_its_robot_stops_on_sigint_in_a_background_job(tmp_path, start_job):
     """No robot up: the learner waits in the liveliness watch, where SIGINT (inherited ignored) stops it."""
     out = tmp_path / "run"
@@ -149,6 +151,7 @@ def test_a_learner_waiting_for_its_robot_stops_on_sigint_in_a_background_job(tmp
     assert line == f"confsm: interrupted before epoch 0 was saved; --resume starts it again (run folder {out})"
 
 
+@pytest.mark.slow
 def test_compare_stops_on_sigint_in_one_line_and_stops_its_runs(tmp_path, start_job):
     out = tmp_path / "cmp"
     args = ["compare", str(PLANAR), "--arms", "passive,literal", "--seeds", "1", "--out", str(out)]
@@ -161,6 +164,7 @@ def test_compare_stops_on_sigint_in_one_line_and_stops_its_runs(tmp_path, start_
     )
 
 
+@pytest.mark.slow
 def test_record_stops_on_sigint_and_closes_its_file(tmp_path, start_job):
     from mcap.reader import make_reader
 
@@ -174,6 +178,7 @@ def test_record_stops_on_sigint_and_closes_its_file(tmp_path, start_job):
         assert make_reader(f).get_summary() is not None  # finished: the summary and footer are there
 
 
+@pytest.mark.slow
 def test_view_stops_on_sigterm_and_ends_its_stream(tmp_path, start_job):
     from confsm.robot_tools.view import RRD_MAGIC
 

@@ -97,6 +97,7 @@ for i in range(100000):
 """
 
 
+@pytest.mark.slow
 def test_every_committed_row_survives_sigkill(tmp_path):
     path = tmp_path / "s.sqlite"
     child = subprocess.Popen(

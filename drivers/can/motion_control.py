@@ -31,6 +31,11 @@ Nothing is taken on trust (a frame can be lost, delayed, duplicated or corrupted
 - two boards answering to one address (POSITION broadcasts of one board at more than
   ADDRESS_CONFLICT_RATE times the broadcast rate) raise `AddressConflict` from the API calls until
   a RATE_WINDOW of the board's broadcasts comes at its own rate again (the second sender gone);
+- over a bus that says who sent each frame (`zenoh`: `ZenohMessage.sender`) each board is pinned to the
+  sender of the first frame heard from it; a board silent from it for RATE_WINDOW robot s that comes back
+  from another sender is a fault: those frames are not taken (counted in `board_moved`) and the API calls
+  for its joints raise `SenderChanged` until the part is opened again (`close()`, `open()`: pins anew).
+  A second sender while the pinned one still talks is two boards at one address (above);
 - `open()` sets the broadcast policy back to POSITION + STATUS, whatever a previous user or a
   storm of bad frames left.
 A `guard` (drivers/claims.py: this client's claim of the part) is asked before every frame that
@@ -111,6 +116,10 @@ class MotionTimeout(MotionNotConfirmed):
 
 class AddressConflict(MotionControlError):
     """POSITION broadcasts of one board come from two senders (two boards set to one address)."""
+
+
+class SenderChanged(MotionControlError):
+    """A board went silent and came back from another sender (another bus): an impostor, or a moved rack."""
 
 
 class NotCommander(MotionControlError):
@@ -314,6 +323,10 @@ class MotionControl:
         self._last_bcast: dict[int, tuple[float, int, int]] = {}
         self.address_conflicts: Counter[int] = Counter()  # board -> times two senders were seen
         self._conflicted: set[int] = set()  # boards whose latest complete rate window had two senders
+        # board -> [sender, stamp of its latest frame]: the bus it was first heard from (buses that say who sent)
+        self._pins: dict[int, list[int | float]] = {}
+        self._moved: dict[int, int] = {}  # board -> the sender it came back from after going silent
+        self.board_moved: Counter[int] = Counter()  # board -> times it came back from another sender
         # The latest POSITION broadcast per joint: plain lists of floats, written 200 times per robot second
         # per board (numpy scalars cost more there); readers take numpy copies.
         self._pos = [math.nan] * n
@@ -349,6 +362,9 @@ class MotionControl:
             self._last_bcast.clear()
             self.address_conflicts.clear()
             self._conflicted.clear()
+            self._pins.clear()
+            self._moved.clear()
+            self.board_moved.clear()
         self._reader = _BusListener.attach(self.bus, self._on_frames, self.clock)
         try:
             self._may_command()
@@ -382,15 +398,29 @@ class MotionControl:
 
     def _on_frames(self, frames: Sequence[can.Message]) -> None:
         """Received frames, in order: runs of well-formed POSITION broadcasts (nearly every frame) under one
-        lock, any other frame on its own."""
+        lock, any other frame on its own. Frames that name their sender (one bus: all or none) are checked
+        against the board's pin: one lookup and compare per frame."""
         i, n = 0, len(frames)
         boards = self._board_set
+        pins = self._pins if getattr(frames[0], "sender", None) is not None else None
         while i < n:
+            first = i
             run, i = p.decode_positions(frames, i)
-            if run:
+            if run and pins is None:
                 with self._mutex:
                     for stamp, board, ticks0, ticks1 in run:
                         if board in boards:
+                            self._position(stamp, board, ticks0, ticks1)
+            elif run:
+                with self._mutex:
+                    for k, (stamp, board, ticks0, ticks1) in enumerate(run, first):
+                        if board in boards:
+                            pin = pins.get(board)
+                            sender = frames[k].sender
+                            if pin is not None and pin[0] == sender:
+                                pin[1] = stamp
+                            elif not self._pin(board, sender, stamp):
+                                continue
                             self._position(stamp, board, ticks0, ticks1)
             if i < n:
                 self._on_message(frames[i])
@@ -400,7 +430,12 @@ class MotionControl:
         """Any frame but a well-formed POSITION broadcast (`p.decode_positions` takes those)."""
         if not p.standard(msg):
             return
-        cls, _, low = p.parse_id(msg.arbitration_id)
+        cls, src, low = p.parse_id(msg.arbitration_id)
+        sender = getattr(msg, "sender", None)
+        if sender is not None and src in self._board_set:
+            with self._mutex:
+                if not self._pin(src, sender, msg.timestamp):
+                    return
         try:
             if cls == p.MsgClass.PERIODIC_MC:
                 if low == p.Periodic.POSITION:
@@ -426,6 +461,33 @@ class MotionControl:
             self.rx_errors[e.kind] += 1
             return
         self.clock.notify()  # outside our lock: the clock looks at the replies under its own
+
+    def _pin(self, board: int, sender: int, stamp: float) -> bool:
+        """Whether to take a frame of `board` from `sender` (the lock held): pins the board to the first sender
+        heard. Another sender is taken while the pinned one still talks (two boards at one address: the rate
+        counts it); after RATE_WINDOW robot s of silence from the pinned one it is refused, and the board faulted."""
+        pin = self._pins.get(board)
+        if pin is None:
+            self._pins[board] = [sender, stamp]
+            return True
+        if pin[0] == sender:
+            pin[1] = stamp
+            return True
+        if board in self._moved:
+            return False
+        if stamp - pin[1] < RATE_WINDOW:
+            return True
+        self._moved[board] = sender
+        self.board_moved[board] += 1
+        log.error(
+            "%s: board %d silent for %.3f s from sender %08x comes back from sender %08x: its frames are not taken",
+            self.part,
+            board,
+            stamp - pin[1],
+            pin[0],
+            sender,
+        )
+        return False
 
     def _position(self, stamp: float, board: int, ticks0: int, ticks1: int) -> None:
         """One POSITION broadcast of one of our boards (the lock held)."""
@@ -530,6 +592,7 @@ class MotionControl:
         A reply that does not come within `retry_after` robot seconds (doubling each time) is asked
         for again, `retries` times; all within `reply_timeout` wall seconds.
         """
+        self._check_pins(idx)
         keys = [self._reply_key(i, cmd) for i in idx]
         with self._cond:
             seen = [self._replies.get(k, (0, None))[0] for k in keys]
@@ -587,6 +650,19 @@ class MotionControl:
         with self._cond:
             return [self._replies[k][1].values for k in keys]
 
+    def _check_pins(self, idx: list[int]) -> None:
+        with self._cond:
+            moved = [(i, self._pins[b][0], self._moved[b]) for i in idx if (b := self.joints[i].board) in self._moved]
+        if moved:
+            i, pinned, sender = moved[0]
+            j = self.joints[i]
+            raise SenderChanged(
+                self.part,
+                j.name,
+                f"board {j.board} went silent and came back from another sender ({pinned:08x}, then {sender:08x}): "
+                f"its frames are not taken; close and open {self.part} again to pin it anew",
+            )
+
     def _check_conflicts(self, idx: list[int]) -> None:
         with self._cond:
             conflict = [i for i in idx if self.joints[i].board in self._conflicted]
@@ -600,6 +676,7 @@ class MotionControl:
             )
 
     def _check_faults(self, idx: list[int]) -> None:
+        self._check_pins(idx)
         self._check_conflicts(idx)
         with self._cond:
             faulted = [(i, int(self._faults[i])) for i in idx if self._faults[i]]
@@ -909,6 +986,7 @@ class MotionControl:
     def encoders(self, joints: Joints = None) -> tuple[np.ndarray, np.ndarray]:
         """(positions deg, reception stamps in clock()) from the latest POSITION broadcasts."""
         idx = self._indices(joints)
+        self._check_pins(idx)
         self._fresh(idx)
         self._check_conflicts(idx)
         with self._cond:
@@ -917,6 +995,7 @@ class MotionControl:
     def encoder_speeds(self, joints: Joints = None) -> np.ndarray:
         """deg per clock() second, from the broadcasts over the last SPEED_WINDOW (updated that often)."""
         idx = self._indices(joints)
+        self._check_pins(idx)
         self._fresh(idx)
         with self._cond:
             return _at(self._speed, idx)

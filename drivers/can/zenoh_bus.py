@@ -3,18 +3,27 @@
 Registered through the `can.interface` entry point, so `can.Bus(interface="zenoh", channel="robot")`
 and python-can's tools (`python -m can.logger -i zenoh -c robot ...`) use it.
 
-Wire format. Frames of channel `C` are published on the key `can/C/frames`. One Zenoh sample
-carries one or more frames::
+Wire format. A frame of channel `C` is published on `can/C/frames/<id key>` (`frame_key`): a
+standard id's three hex digits, one chunk each (`1/3/1` for 0x131), an extended id as
+`x/<8 hex digits>`. With the iCub id layout (class, source, destination: drivers/can/protocol.py)
+board N's own frames are `can/C/frames/*/N/*` and the host's frames to it `can/C/frames/*/0/N`,
+so an ACL can grant one part's boards, not only the whole bus (drivers/security.py, `can:N,...`).
+A bus subscribes `can/C/frames/**`, which takes a sample put on `can/C/frames` itself too.
+One Zenoh sample carries one or more frames of one key::
 
     header  <B version=1> <I sender> <I seq>          9 bytes, little-endian
     frame   <d timestamp> <I arbitration_id> <B flags> <B dlc> <B length> <data: length bytes>
 
 `sender` is a random id per bus and `seq` the sequence number of the sample's first frame
-(consecutive frames count up), so a receiver counts frames lost between two samples of one
-sender (`frames_lost`). Flags: 0x01 extended id, 0x02 remote, 0x04 error, 0x08 FD, 0x10 bit
-rate switch, 0x20 error state indicator. Samples are reliable, congestion control BLOCK,
-priority REAL_TIME, express: `send` puts one frame per sample at once; `send_many` packs a
-burst into samples of up to `MAX_BATCH` frames (a tenth of the cost per frame, no waiting).
+(consecutive frames count up, across keys: one session delivers its samples of one priority in
+order), so a receiver counts frames lost between two samples of one sender (`frames_lost`; a
+frame the ACL kept from this receiver counts too). A received frame is a `ZenohMessage`: its
+`sender` tells the buses apart (a host pins each board to the bus it first heard it from).
+Flags: 0x01 extended id, 0x02 remote, 0x04 error, 0x08 FD, 0x10 bit rate switch, 0x20 error
+state indicator. Samples are reliable, congestion control BLOCK,
+priority REAL_TIME, express: `send` puts one frame per sample at once; `send_many` packs each
+run of frames of one key in a burst into samples of up to `MAX_BATCH` frames (a tenth of the
+cost per frame, no waiting).
 Each bus also answers queries on `can/C/sync/<sender>`, which `shutdown` uses to make sure
 what it sent has arrived before it closes the session.
 
@@ -38,6 +47,7 @@ import atexit
 import collections
 import contextlib
 import dataclasses
+import itertools
 import json
 import os
 import struct
@@ -60,6 +70,7 @@ _HEADER = struct.Struct("<BII")
 _FRAME = struct.Struct("<dIBBB")
 _VERSION = 1
 MAX_BATCH = 64  # frames per sample: about 1.5 KB, well under one Zenoh batch
+MAX_PUBLISHERS = 1024  # frame keys a bus keeps a publisher for (standard ids need at most 2048)
 _EXTENDED, _REMOTE, _ERROR, _FD, _BRS, _ESI = 0x01, 0x02, 0x04, 0x08, 0x10, 0x20
 # Rendezvous ports live below Linux's ephemeral range (32768-60999) so that no outgoing
 # connection is handed one of them.
@@ -94,7 +105,38 @@ def rendezvous_port(channel: str) -> int:
 
 
 def frames_key(channel: str) -> str:
+    """Where the frames of `channel` travel: each under its own `frame_key`."""
     return f"can/{channel}/frames"
+
+
+def frame_key(arbitration_id: int, is_extended_id: bool) -> str:
+    """The key, below `frames_key`, of a frame with this id: pure, so any python-can user gets the same."""
+    if is_extended_id:
+        return f"x/{arbitration_id:08x}"
+    return f"{arbitration_id >> 8:x}/{(arbitration_id >> 4) & 0xF:x}/{arbitration_id & 0xF:x}"
+
+
+class ZenohMessage(can.Message):
+    """A frame as a `ZenohBus` receives it: `sender` is the id of the bus that sent it (random per bus)."""
+
+    __slots__ = ("sender",)
+
+    def __init__(self, *args: Any, sender: int, **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        self.sender = sender
+
+    def __copy__(self) -> ZenohMessage:  # can.Message's own copies would drop `sender`
+        return ZenohMessage(sender=self.sender, **_fields(self))
+
+    def __deepcopy__(self, memo: dict[int, Any] | None) -> ZenohMessage:
+        return ZenohMessage(sender=self.sender, **{**_fields(self), "data": bytearray(self.data)})
+
+
+def _fields(msg: can.Message) -> dict[str, Any]:
+    return {name: getattr(msg, name) for name in _MESSAGE_FIELDS}
+
+
+_MESSAGE_FIELDS = [n for n in can.Message.__slots__ if n != "__weakref__"]
 
 
 def sync_key(channel: str, bus_id: str) -> str:
@@ -116,7 +158,7 @@ def encode_frame(msg: can.Message, timestamp: float) -> bytes:
 
 
 def decode_sample(payload: bytes, channel: str) -> tuple[int, int, list[can.Message]]:
-    """(sender, seq of the first frame, frames) of one sample; ValueError if malformed."""
+    """(sender, seq of the first frame, frames: `ZenohMessage`s) of one sample; ValueError if malformed."""
     if len(payload) < _HEADER.size:
         raise ValueError("short sample")
     version, sender, seq = _HEADER.unpack_from(payload)
@@ -132,7 +174,7 @@ def decode_sample(payload: bytes, channel: str) -> tuple[int, int, list[can.Mess
         if end - off < length:
             raise ValueError("truncated frame data")
         msgs.append(
-            can.Message(
+            ZenohMessage(
                 timestamp=ts,
                 arbitration_id=arb,
                 is_extended_id=bool(flags & _EXTENDED),
@@ -144,27 +186,18 @@ def decode_sample(payload: bytes, channel: str) -> tuple[int, int, list[can.Mess
                 dlc=dlc,
                 data=payload[off : off + length],
                 channel=channel,
+                sender=sender,
             )
         )
         off += length
     return sender, seq, msgs
 
 
-def _copy(msg: can.Message, timestamp: float, channel: str) -> can.Message:
+def _copy(msg: can.Message, timestamp: float, channel: str, sender: int) -> ZenohMessage:
     """`msg` as this bus's own receive path shows it back (`is_rx=False`)."""
-    return can.Message(
-        timestamp=timestamp,
-        arbitration_id=msg.arbitration_id,
-        is_extended_id=msg.is_extended_id,
-        is_remote_frame=msg.is_remote_frame,
-        is_error_frame=msg.is_error_frame,
-        is_fd=msg.is_fd,
-        bitrate_switch=msg.bitrate_switch,
-        error_state_indicator=msg.error_state_indicator,
-        dlc=msg.dlc,
-        data=msg.data,
-        channel=channel,
-        is_rx=False,
+    return ZenohMessage(
+        **{**_fields(msg), "timestamp": timestamp, "channel": channel, "is_rx": False, "data": msg.data},
+        sender=sender,
     )
 
 
@@ -182,7 +215,7 @@ def _endpoints(value: str | list[str] | None) -> list[str]:
 class ZenohBus(DequeReceiver, can.BusABC):
     """A CAN bus shared by every `ZenohBus` of the same channel on one Zenoh network.
 
-    :param channel: bus name; frames travel on `can/<channel>/frames`.
+    :param channel: bus name; frames travel on `can/<channel>/frames/**` (`frame_key`).
     :param port: loopback rendezvous port (default: derived from the channel name).
     :param listen: Zenoh endpoints to listen on (`tcp/<this host's address>:PORT` for other hosts
         to connect to); with `connect` or `zenoh_config` it replaces the rendezvous.
@@ -250,16 +283,13 @@ class ZenohBus(DequeReceiver, can.BusABC):
             key = frames_key(channel)
             # Called on Zenoh's own thread (indirect=False): an indirect callback runs on a
             # non-daemon Python thread that keeps the interpreter from exiting.
-            self._sub = self._session.declare_subscriber(key, zenoh.handlers.Callback(self._on_sample, indirect=False))
-            # Remote destinations only: this bus delivers its own frames itself when asked to.
-            self._pub = self._session.declare_publisher(
-                key,
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                priority=zenoh.Priority.REAL_TIME,
-                express=True,
-                reliability=zenoh.Reliability.RELIABLE,
-                allowed_destination=zenoh.Locality.REMOTE,
+            self._sub = self._session.declare_subscriber(
+                f"{key}/**", zenoh.handlers.Callback(self._on_sample, indirect=False)
             )
+            # One publisher per frame key, declared as first used; this one, on the key above them all,
+            # only tells whether another bus is reachable (it matches their subscribers).
+            self._pubs: dict[tuple[int, bool], zenoh.Publisher] = {}
+            self._pub = self._publisher(key)
             here = sync_key(channel, f"{self._sender:08x}")
             self._sync = self._session.declare_queryable(
                 here,
@@ -273,6 +303,25 @@ class ZenohBus(DequeReceiver, can.BusABC):
             self._session.close()
             raise
         _open_buses.add(self)
+
+    def _publisher(self, key: str) -> zenoh.Publisher:
+        # Remote destinations only: this bus delivers its own frames itself when asked to.
+        return self._session.declare_publisher(
+            key,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
+            reliability=zenoh.Reliability.RELIABLE,
+            allowed_destination=zenoh.Locality.REMOTE,
+        )
+
+    def _frame_publisher(self, arbitration_id: int, is_extended_id: bool) -> zenoh.Publisher:
+        """The publisher of a frame's key (the tx lock held); past `MAX_PUBLISHERS` keys the oldest goes."""
+        if len(self._pubs) >= MAX_PUBLISHERS:
+            self._pubs.pop(next(iter(self._pubs))).undeclare()
+        key = f"{frames_key(self.channel)}/{frame_key(arbitration_id, is_extended_id)}"
+        self._pubs[arbitration_id, is_extended_id] = pub = self._publisher(key)
+        return pub
 
     @staticmethod
     def _load_security(spec: Any, channel: str) -> Security | None:
@@ -415,7 +464,7 @@ class ZenohBus(DequeReceiver, can.BusABC):
         self.send_many((msg,))
 
     def send_many(self, msgs: Iterable[can.Message]) -> None:
-        """Publish frames in order as few samples (one per `MAX_BATCH` frames).
+        """Publish frames in order as few samples (one per run of frames of one key, up to `MAX_BATCH`).
 
         What a sender with a burst in hand (a card rack's tick) calls instead of a loop of
         `send`: receivers get the same frames, at a fraction of the cost per frame
@@ -425,18 +474,23 @@ class ZenohBus(DequeReceiver, can.BusABC):
             raise can.CanOperationError("zenoh: send on a bus that is shut down")
         now = time.time()
         stamped = [(m, m.timestamp if self.preserve_timestamps else now) for m in msgs]
-        for i in range(0, len(stamped), MAX_BATCH):
-            chunk = stamped[i : i + MAX_BATCH]
-            frames = b"".join(encode_frame(m, t) for m, t in chunk)
-            with self._tx_lock:
-                try:
-                    self._pub.put(_HEADER.pack(_VERSION, self._sender, self._seq) + frames)
-                except zenoh.ZError as e:
-                    raise can.CanOperationError(f"zenoh: send on {self.channel_info}: {e}") from e
-                self._seq = (self._seq + len(chunk)) % (1 << 32)
-                self._sent_any = True
+        with self._tx_lock:  # the runs in order: their seq numbers count up across keys
+            for ident, run in itertools.groupby(stamped, key=lambda mt: (mt[0].arbitration_id, mt[0].is_extended_id)):
+                pub = self._pubs.get(ident) or self._frame_publisher(*ident)
+                frames = list(run)
+                for i in range(0, len(frames), MAX_BATCH):
+                    chunk = frames[i : i + MAX_BATCH]
+                    try:
+                        pub.put(
+                            _HEADER.pack(_VERSION, self._sender, self._seq)
+                            + b"".join(encode_frame(m, t) for m, t in chunk)
+                        )
+                    except zenoh.ZError as e:
+                        raise can.CanOperationError(f"zenoh: send on {self.channel_info}: {e}") from e
+                    self._seq = (self._seq + len(chunk)) % (1 << 32)
+                    self._sent_any = True
         if self.receive_own_messages:
-            self._enqueue([_copy(m, t, self.channel) for m, t in stamped])
+            self._enqueue([_copy(m, t, self.channel, self._sender) for m, t in stamped])
 
     def _drain(self) -> None:
         """Wait until every other bus has taken in what this one sent (or `drain_timeout` passes).
@@ -469,5 +523,6 @@ class ZenohBus(DequeReceiver, can.BusABC):
                 self._drain()
             self._sync.undeclare()
             self._sub.undeclare()
-            self._pub.undeclare()
+            for pub in (*self._pubs.values(), self._pub):
+                pub.undeclare()
         self._session.close()
