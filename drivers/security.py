@@ -30,7 +30,7 @@ with a `ConfigError` naming the file, the field and what was expected.
 Key groups in a grant: `can` is `can/<channel>/**`, `camera` `<robot>/cam/**`, `clock`
 `<robot>/clock`, `liveliness` `<robot>/alive/**`; anything else with a `/` is a Zenoh key
 expression. `can:3,4` (publish only) is part of the bus: the host's frames to boards 3 and 4
-(`can/<channel>/frames/*/0/3`, ..., the keys `drivers/can/zenoh_bus.py` puts them on): a learner granted a
+(`can/<channel>/frames/to/3`, ..., the keys `drivers/can/zenoh_bus.py` puts them on): a learner granted a
 part's boards commands that part and no other, and cannot speak as a board (forge its broadcasts or replies);
 a card rack's grant is `can`. Subscribe to `can` to read the bus (a bus subscribes to all of it).
 `publish` lets the subject put (and delete), answer queries and declare liveliness
@@ -54,7 +54,7 @@ from pathlib import Path
 from typing import Any
 
 from drivers import config
-from drivers.can.protocol import BOARD_ADDRESSES, HOST
+from drivers.can.protocol import BOARD_ADDRESSES
 
 KEY_GROUPS = {
     "can": "can/{channel}/**",
@@ -234,7 +234,7 @@ class Security:
             if n.startswith(BOARDS_GROUP):
                 frames = f"can/{channel}/frames"
                 for b in board_list(n):
-                    out.append(f"{frames}/*/{HOST:x}/{b:x}")
+                    out.append(f"{frames}/to/{b:x}")
                 out.append(f"can/{channel}/sync/**")  # each bus's drain queryable (zenoh_bus.sync_key)
             else:
                 out.append(KEY_GROUPS[n].format(robot=robot, channel=channel) if n in KEY_GROUPS else n)

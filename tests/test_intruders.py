@@ -133,39 +133,33 @@ def test_on_a_secured_bus_a_process_without_credentials_hears_and_moves_nothing(
         rack.stop()
 
 
-def test_on_a_secured_bus_a_learner_granted_another_part_neither_moves_nor_forges_this_one(site, secured):  # noqa: F811
-    """learner2 may command board 1 only (`can:1`): board 2 never hears it, and it cannot speak as a board."""
+def insider(site, secured, user: str) -> tuple[int, float, int, str]:  # noqa: F811
+    """`probe` by a process holding `user`'s credentials on the secured bus."""
     channel, ep, cards_bus, host_bus = secured
     rack, mc = world(cards_bus, host_bus)
-    intruder = ZenohBus(
-        channel, connect=ep, preserve_timestamps=True, security=str(section(site, "learner", "learner2", listen=False))
-    )
+    sec = str(section(site, "learner", user, listen=False))
+    intruder = ZenohBus(channel, connect=ep, preserve_timestamps=True, security=sec)
     try:
-        frames, moved, accepted, said = probe(intruder, mc, rack)
-        report("secured, credentials granted board 1 only", frames, moved, accepted, said)
-        assert frames > 0 and moved == 0.0 and accepted == 0 and said == "read the card's own angle"
+        return probe(intruder, mc, rack)
     finally:
         intruder.shutdown()
         mc.close()
         rack.stop()
+
+
+def test_on_a_secured_bus_a_learner_granted_another_part_neither_moves_nor_forges_this_one(site, secured):  # noqa: F811
+    """learner2 may command board 1 only (`can:1`): board 2 never hears it, and it cannot speak as a board."""
+    frames, moved, accepted, said = insider(site, secured, "learner2")
+    report("secured, credentials granted board 1 only", frames, moved, accepted, said)
+    assert frames > 0 and moved == 0.0 and accepted == 0 and said == "read the card's own angle"
 
 
 def test_on_a_secured_bus_the_learners_own_credentials_command_its_part_and_still_forge_no_read(site, secured):  # noqa: F811
     """A second process holding the learner's credentials has the learner's rights: credentials are the boundary
     (keep them to the learner's host), and pinning still refuses its forged broadcasts."""
-    channel, ep, cards_bus, host_bus = secured
-    rack, mc = world(cards_bus, host_bus)
-    intruder = ZenohBus(
-        channel, connect=ep, preserve_timestamps=True, security=str(section(site, "learner", "learner", listen=False))
-    )
-    try:
-        frames, moved, accepted, said = probe(intruder, mc, rack)
-        report("secured, the learner's own credentials", frames, moved, accepted, said)
-        assert frames > 0 and moved == pytest.approx(MOVE_DEG, abs=J2.tolerance)
-        # its forged frames reach the robot's bus, which forwards them to no other peer: the host sees board 2 fall
-        # silent (StaleEncoders); where they reach it (a mesh, a router), pinning refuses them (SenderChanged)
-        assert accepted == 0 and said in ("StaleEncoders", "SenderChanged")
-    finally:
-        intruder.shutdown()
-        mc.close()
-        rack.stop()
+    frames, moved, accepted, said = insider(site, secured, "learner")
+    report("secured, the learner's own credentials", frames, moved, accepted, said)
+    assert frames > 0 and moved == pytest.approx(MOVE_DEG, abs=J2.tolerance)
+    # its forged frames reach the robot's bus, which forwards them to no other peer: the host sees board 2 fall
+    # silent (StaleEncoders); where they reach it (a mesh, a router), pinning refuses them (SenderChanged)
+    assert accepted == 0 and said in ("StaleEncoders", "SenderChanged")

@@ -80,20 +80,21 @@ def part(name: str, joints, bus) -> MotionControl:
 # ---------------------------------------------------------------- the keys
 
 
-def test_frames_travel_on_their_ids_key_in_order_and_counted_across_keys():
-    assert frame_key(0x131, False) == "1/3/1" and frame_key(0x7FF, False) == "7/f/f"
-    assert frame_key(0x131, True) == "x/00000131"
+def test_frames_travel_on_their_keys_in_order_and_counted_across_keys():
+    assert frame_key(0x131, False) == "from" and frame_key(0x7F0, False) == "from"  # boards' frames: one key
+    assert frame_key(0x201, False) == "to/1" and frame_key(0x00E, False) == "to/e"  # the host's, per board
+    assert frame_key(0x131, True) == "x"
     ch = free_zenoh_channel("keys")
     a, b = ZenohBus(ch), ZenohBus(ch)
     seen: list[tuple[str, int]] = []
     watch = b._session.declare_subscriber(
-        f"{frames_key(ch)}/*/1/*",  # what board 1 sends, as an ACL names it
+        f"{frames_key(ch)}/**",
         lambda s: seen.append((str(s.key_expr), len(decode_sample(s.payload.to_bytes(), ch)[2]))),
         allowed_origin=zenoh.Locality.REMOTE,
     )
     try:
         wait_until(lambda: a._pub.matching_status.matching, "peer")
-        ids = [0x111] * (MAX_BATCH + 3) + [0x201, 0x111, 0x113, 0x113, 0x1A1]
+        ids = [0x111] * (MAX_BATCH + 3) + [0x112, 0x121, 0x201, 0x203, 0x203, 0x1A1]
         a.send_many(
             can.Message(arbitration_id=i, data=struct.pack("<I", n), is_extended_id=False) for n, i in enumerate(ids)
         )
@@ -102,10 +103,17 @@ def test_frames_travel_on_their_ids_key_in_order_and_counted_across_keys():
         assert [m.arbitration_id for m in got] == [*ids, 0x1ABCDE]
         assert [struct.unpack("<I", m.data)[0] for m in got[:-1]] == list(range(len(ids)))
         assert b.frames_lost == 0 and b.malformed == 0
-        # one sample per run of one id (up to MAX_BATCH frames): a burst of mixed ids is split where the key changes
+        # one sample per run of one key (up to MAX_BATCH frames): a rack's burst of several boards is one run
         k = frames_key(ch)
-        wait_until(lambda: len(seen) == 4, "board 1's samples")
-        assert seen == [(f"{k}/1/1/1", MAX_BATCH), (f"{k}/1/1/1", 3), (f"{k}/1/1/1", 1), (f"{k}/1/1/3", 2)]
+        wait_until(lambda: len(seen) == 6, "the samples")
+        assert seen == [
+            (f"{k}/from", MAX_BATCH),
+            (f"{k}/from", 5),
+            (f"{k}/to/1", 1),
+            (f"{k}/to/3", 2),
+            (f"{k}/from", 1),
+            (f"{k}/x", 1),
+        ]
     finally:
         watch.undeclare()
         a.shutdown()
@@ -115,12 +123,12 @@ def test_frames_travel_on_their_ids_key_in_order_and_counted_across_keys():
 def test_a_boards_group_expands_to_the_frames_to_and_from_those_boards(site):
     sec = load_security(section(site, "robot", "robot", listen=True), can_channel="icub")
     assert sec.keys(["can:3,4"]) == [
-        "can/icub/frames/*/0/3",
-        "can/icub/frames/*/0/4",
+        "can/icub/frames/to/3",
+        "can/icub/frames/to/4",
         "can/icub/sync/**",
     ]
     rules = {r["id"]: r["key_exprs"] for r in sec.acl()["rules"]}
-    assert rules["grant2-publish-in"] == ["can/icub/frames/*/0/1", "can/icub/sync/**"]
+    assert rules["grant2-publish-in"] == ["can/icub/frames/to/1", "can/icub/sync/**"]
     assert rules["grant2-publish-out"] == ["can/icub/**"]  # the bus's subscriber to the whole channel goes out
     assert rules["grant0-publish-in"] == rules["grant0-publish-out"] == ["can/icub/**"]  # the whole bus: as before
 
@@ -175,9 +183,9 @@ def test_a_learner_granted_one_parts_boards_commands_it_and_not_the_other(site, 
     """Old code: every frame went on one key, so `can:1` could not be granted (nor expressed)."""
     ch, _, rack = cards
     bus = host_bus(site, cards, "learner2")
-    as_board = []  # what reaches the robot's bus on board 1's own keys from another session
+    as_board = []  # what reaches the robot's bus on the boards' key from another session
     rack.bus._session.declare_subscriber(
-        f"{frames_key(ch)}/*/1/*", as_board.append, allowed_origin=zenoh.Locality.REMOTE
+        f"{frames_key(ch)}/from", as_board.append, allowed_origin=zenoh.Locality.REMOTE
     )
     try:
         with part("a", FAST[:2], bus) as a, part("b", FAST[2:], bus) as b:

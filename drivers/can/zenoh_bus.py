@@ -3,12 +3,12 @@
 Registered through the `can.interface` entry point, so `can.Bus(interface="zenoh", channel="robot")`
 and python-can's tools (`python -m can.logger -i zenoh -c robot ...`) use it.
 
-Wire format. A frame of channel `C` is published on `can/C/frames/<id key>` (`frame_key`): a
-standard id's three hex digits, one chunk each (`1/3/1` for 0x131), an extended id as
-`x/<8 hex digits>`. With the iCub id layout (class, source, destination: drivers/can/protocol.py)
-board N's own frames are `can/C/frames/*/N/*` and the host's frames to it `can/C/frames/*/0/N`,
-so an ACL can grant one part's boards, not only the whole bus (drivers/security.py, `can:N,...`).
-A bus subscribes `can/C/frames/**`, which takes a sample put on `can/C/frames` itself too.
+Wire format. A frame of channel `C` is published on `can/C/frames/<key>` (`frame_key`), by the iCub id
+layout (class, source, destination: drivers/can/protocol.py): the host's frames to board N on `to/<N in hex>`,
+every board's frames on `from`, extended ids on `x`. So an ACL can grant a learner one part's boards (it may
+put on their `to/` keys and nowhere else: drivers/security.py, `can:N,...`) and keep everyone but the card
+racks off `from` (nobody else can speak as a board), while a rack's burst of its boards' broadcasts still
+travels as one sample. A bus subscribes `can/C/frames/**`, which takes a sample put on `can/C/frames` too.
 One Zenoh sample carries one or more frames of one key::
 
     header  <B version=1> <I sender> <I seq>          9 bytes, little-endian
@@ -63,6 +63,7 @@ import can
 import zenoh
 
 from drivers.can.bus import DequeReceiver
+from drivers.can.protocol import HOST
 from drivers.security import Security, load_security
 from drivers.zenoh_session import ZenohConfig, to_zenoh_config
 
@@ -70,7 +71,6 @@ _HEADER = struct.Struct("<BII")
 _FRAME = struct.Struct("<dIBBB")
 _VERSION = 1
 MAX_BATCH = 64  # frames per sample: about 1.5 KB, well under one Zenoh batch
-MAX_PUBLISHERS = 1024  # frame keys a bus keeps a publisher for (standard ids need at most 2048)
 _EXTENDED, _REMOTE, _ERROR, _FD, _BRS, _ESI = 0x01, 0x02, 0x04, 0x08, 0x10, 0x20
 # Rendezvous ports live below Linux's ephemeral range (32768-60999) so that no outgoing
 # connection is handed one of them.
@@ -110,10 +110,12 @@ def frames_key(channel: str) -> str:
 
 
 def frame_key(arbitration_id: int, is_extended_id: bool) -> str:
-    """The key, below `frames_key`, of a frame with this id: pure, so any python-can user gets the same."""
+    """The key, below `frames_key`, of a frame with this id (pure: any python-can user gets the same)."""
     if is_extended_id:
-        return f"x/{arbitration_id:08x}"
-    return f"{arbitration_id >> 8:x}/{(arbitration_id >> 4) & 0xF:x}/{arbitration_id & 0xF:x}"
+        return "x"
+    if (arbitration_id >> 4) & 0xF == HOST:
+        return f"to/{arbitration_id & 0xF:x}"
+    return "from"
 
 
 class ZenohMessage(can.Message):
@@ -286,9 +288,10 @@ class ZenohBus(DequeReceiver, can.BusABC):
             self._sub = self._session.declare_subscriber(
                 f"{key}/**", zenoh.handlers.Callback(self._on_sample, indirect=False)
             )
-            # One publisher per frame key, declared as first used; this one, on the key above them all,
-            # only tells whether another bus is reachable (it matches their subscribers).
-            self._pubs: dict[tuple[int, bool], zenoh.Publisher] = {}
+            # One publisher per frame key, declared as first used, found by id; this one, on the key above
+            # them all, only tells whether another bus is reachable (it matches their subscribers).
+            self._pubs: dict[str, zenoh.Publisher] = {}
+            self._pub_of: dict[tuple[int, bool], zenoh.Publisher] = {}
             self._pub = self._publisher(key)
             here = sync_key(channel, f"{self._sender:08x}")
             self._sync = self._session.declare_queryable(
@@ -316,11 +319,13 @@ class ZenohBus(DequeReceiver, can.BusABC):
         )
 
     def _frame_publisher(self, arbitration_id: int, is_extended_id: bool) -> zenoh.Publisher:
-        """The publisher of a frame's key (the tx lock held); past `MAX_PUBLISHERS` keys the oldest goes."""
-        if len(self._pubs) >= MAX_PUBLISHERS:
-            self._pubs.pop(next(iter(self._pubs))).undeclare()
-        key = f"{frames_key(self.channel)}/{frame_key(arbitration_id, is_extended_id)}"
-        self._pubs[arbitration_id, is_extended_id] = pub = self._publisher(key)
+        """The publisher of a frame's key (the tx lock held)."""
+        key = frame_key(arbitration_id, is_extended_id)
+        pub = self._pubs.get(key)
+        if pub is None:
+            self._pubs[key] = pub = self._publisher(f"{frames_key(self.channel)}/{key}")
+        if not is_extended_id:  # at most 2048 standard ids; extended ones are looked up by key each time
+            self._pub_of[arbitration_id, is_extended_id] = pub
         return pub
 
     @staticmethod
@@ -464,7 +469,8 @@ class ZenohBus(DequeReceiver, can.BusABC):
         self.send_many((msg,))
 
     def send_many(self, msgs: Iterable[can.Message]) -> None:
-        """Publish frames in order as few samples (one per run of frames of one key, up to `MAX_BATCH`).
+        """Publish frames in order as few samples (one per run of frames of one key, up to `MAX_BATCH`:
+        a card rack's burst is one run).
 
         What a sender with a burst in hand (a card rack's tick) calls instead of a loop of
         `send`: receivers get the same frames, at a fraction of the cost per frame
@@ -475,8 +481,13 @@ class ZenohBus(DequeReceiver, can.BusABC):
         now = time.time()
         stamped = [(m, m.timestamp if self.preserve_timestamps else now) for m in msgs]
         with self._tx_lock:  # the runs in order: their seq numbers count up across keys
-            for ident, run in itertools.groupby(stamped, key=lambda mt: (mt[0].arbitration_id, mt[0].is_extended_id)):
-                pub = self._pubs.get(ident) or self._frame_publisher(*ident)
+            pub_of, find = self._pub_of, self._frame_publisher
+
+            def publisher(mt: tuple[can.Message, float]) -> zenoh.Publisher:
+                ident = (mt[0].arbitration_id, mt[0].is_extended_id)
+                return pub_of.get(ident) or find(*ident)
+
+            for pub, run in itertools.groupby(stamped, key=publisher):
                 frames = list(run)
                 for i in range(0, len(frames), MAX_BATCH):
                     chunk = frames[i : i + MAX_BATCH]
