@@ -87,9 +87,11 @@ def test_frames_travel_on_their_keys_in_order_and_counted_across_keys():
     ch = free_zenoh_channel("keys")
     a, b = ZenohBus(ch), ZenohBus(ch)
     seen: list[tuple[str, int]] = []
-    watch = b._session.declare_subscriber(
+    watch = b._session.declare_subscriber(  # on Zenoh's thread: no Python thread to outlive the test
         f"{frames_key(ch)}/**",
-        lambda s: seen.append((str(s.key_expr), len(decode_sample(s.payload.to_bytes(), ch)[2]))),
+        zenoh.handlers.Callback(
+            lambda s: seen.append((str(s.key_expr), len(decode_sample(s.payload.to_bytes(), ch)[2]))), indirect=False
+        ),
         allowed_origin=zenoh.Locality.REMOTE,
     )
     try:
@@ -184,8 +186,10 @@ def test_a_learner_granted_one_parts_boards_commands_it_and_not_the_other(site, 
     ch, _, rack = cards
     bus = host_bus(site, cards, "learner2")
     as_board = []  # what reaches the robot's bus on the boards' key from another session
-    rack.bus._session.declare_subscriber(
-        f"{frames_key(ch)}/from", as_board.append, allowed_origin=zenoh.Locality.REMOTE
+    watch = rack.bus._session.declare_subscriber(
+        f"{frames_key(ch)}/from",
+        zenoh.handlers.Callback(as_board.append, indirect=False),
+        allowed_origin=zenoh.Locality.REMOTE,
     )
     try:
         with part("a", FAST[:2], bus) as a, part("b", FAST[2:], bus) as b:
@@ -209,6 +213,7 @@ def test_a_learner_granted_one_parts_boards_commands_it_and_not_the_other(site, 
             a.wait_motion_done(timeout=WAIT)
             assert as_board == [] and a.encoders()[0] == pytest.approx([1.0, 1.0], abs=FAST[0].tolerance)
     finally:
+        watch.undeclare()
         bus.shutdown()
 
 
