@@ -25,7 +25,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("LP_NUM_THREADS", "0")  # as `python -m sim_bridge.daemon` renders (its RENDERING)
 
-from drivers.camera import CameraSubscriber, frames_after  # noqa: E402
+from drivers.camera import CameraInfo, CameraSubscriber, frames_after  # noqa: E402
 from drivers.clock import Clock  # noqa: E402
 from drivers.robot import RobotConfig, load_robot  # noqa: E402
 from drivers.zenoh_session import ZenohConfig, open_session  # noqa: E402
@@ -68,7 +68,12 @@ def bench_bridge(cfg: RobotConfig, seconds: float, cameras: str, lockstep: bool 
         with bridge, Clock(session, cfg.name) as clock:
             demand, sub_clock = cameras == "learner", clock if lockstep else None
             if cameras != "off":
-                subs = [CameraSubscriber(session, cfg.name, n, on_demand=demand, clock=sub_clock) for n in cfg.cameras]
+                subs = [
+                    CameraSubscriber(
+                        session, cfg.name, n, on_demand=demand, clock=sub_clock, info=CameraInfo.from_config(cam)
+                    )
+                    for n, cam in cfg.cameras.items()
+                ]
             end = time.monotonic() + seconds
             while time.monotonic() < end:
                 if cameras == "learner":
