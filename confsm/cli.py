@@ -29,6 +29,7 @@ import dataclasses
 import errno
 import gc
 import importlib
+import linecache
 import logging
 import os
 import signal
@@ -74,13 +75,19 @@ def _interrupt(signum: int, frame: FrameType | None) -> None:
     """The handler of SIGINT and SIGTERM: raises Interrupted, once."""
     if _raised:
         return  # the first one is on its way out, closing files and stopping the world: let it
-    if _importing(frame):
+    if _importing(frame) or _keeping_a_lock(frame):
         # An exception raised inside an import can be lost (in compile()) or turned into an ImportError (a
-        # C extension's init): the signal comes again once the import is done.
-        threading.Timer(RETRY_S, signal.pthread_kill, (threading.main_thread().ident, signum)).start()
+        # C extension's init); one raised while threading takes or gives back a lock leaves it held by nobody's
+        # `with` (the next `with` on it, the teardown's included, waits forever). The signal comes again.
+        _again(signum)
         return
     _raised.append(signum)
     raise Interrupted(signum)
+
+
+def _again(signum: int) -> None:
+    """Send `signum` to the main thread again in RETRY_S wall seconds."""
+    threading.Timer(RETRY_S, signal.pthread_kill, (threading.main_thread().ident, signum)).start()
 
 
 def _importing(frame: FrameType | None) -> bool:
@@ -89,6 +96,17 @@ def _importing(frame: FrameType | None) -> bool:
             return True
         frame = frame.f_back
     return False
+
+
+def _keeping_a_lock(frame: FrameType | None) -> bool:
+    """The main thread is in threading's own code, other than blocked waiting: `Condition.__enter__` after its
+    lock was taken and before the `with` body that releases it, a wait between giving its lock back and the
+    `try` that retakes it. Blocked in a wait's or a join's acquire, an exception is safe (their `try` restores
+    the lock), and is what ends a long wait."""
+    if frame is None or frame.f_code.co_filename != threading.__file__:
+        return False
+    line = linecache.getline(frame.f_code.co_filename, frame.f_lineno)
+    return not (frame.f_code.co_name in ("wait", "_wait_for_tstate_lock") and "acquire(" in line)
 
 
 def watch_clients(session: zenoh.Session, robot: str, own: str = "sim") -> LivelinessWatcher:

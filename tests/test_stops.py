@@ -20,6 +20,7 @@ from collections.abc import Callable, Iterator
 
 import pytest
 
+from confsm import cli
 from confsm.run.progress import Progress, say
 from drivers.zenoh_session import free_tcp_endpoint
 from tests.helpers import ROOT, Lines, store_rows
@@ -217,3 +218,55 @@ def test_a_message_clears_the_live_progress_line_first():
     say("confsm: interrupted after epoch 1, step 3", stream=term)
     blank = "\r" + " " * len("epoch 1/2 reach step 3/30") + "\r"
     assert term.getvalue() == "\repoch 1/2 reach step 3/30" + blank + "confsm: interrupted after epoch 1, step 3\n"
+
+
+class _SignalledWhileTaken(threading.Condition):
+    """A Condition whose lock, once a `with` has taken it and before the `with` body, gets a stop signal: the
+    handler is called with the frame of threading's `Condition.__enter__`, as a real signal would find it."""
+
+    def __init__(self) -> None:
+        lock = threading.Lock()
+
+        class Lock:
+            acquire, release = lock.acquire, lock.release
+
+            def __enter__(self) -> bool:
+                lock.acquire()
+                cli._interrupt(signal.SIGINT, sys._getframe(1))
+                return True
+
+            def __exit__(self, *exc: object) -> None:
+                lock.release()
+
+        self.lock = lock
+        super().__init__(Lock())
+
+
+def test_a_stop_signal_never_lands_between_taking_a_lock_and_the_with_that_releases_it(monkeypatch):
+    """The Ctrl-C deadlock: Interrupted raised in `Condition.__enter__` after its lock was taken left the lock
+    held, and the teardown's `with` on the same clock waited forever. There the signal is sent again instead;
+    blocked in a wait it is raised (the wait's `try` restores the lock), so a long wait still ends."""
+    again: list[int] = []
+    monkeypatch.setattr(cli, "_again", again.append)
+    monkeypatch.setattr(cli, "_raised", [])
+    cond = _SignalledWhileTaken()
+    with cond:
+        pass
+    assert again == [signal.SIGINT]
+    assert not cond.lock.locked()
+
+    plain = threading.Condition(threading.Lock())
+    waiter = threading.Thread(target=lambda: plain.__enter__() and plain.wait(WAIT), daemon=True)
+    waiter.start()
+    deadline = time.monotonic() + WAIT
+    while (frame := sys._current_frames().get(waiter.ident)) is None or cli._keeping_a_lock(frame):
+        assert time.monotonic() < deadline, "the waiter never blocked in its wait"
+        time.sleep(0.001)
+    assert frame.f_code.co_name == "wait"
+    with pytest.raises(cli.Interrupted):
+        cli._interrupt(signal.SIGINT, frame)
+    assert again == [signal.SIGINT]
+    plain.acquire()  # the waiter gave the lock back while it waits
+    plain.notify_all()
+    plain.release()
+    waiter.join(WAIT)
