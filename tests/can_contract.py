@@ -198,6 +198,7 @@ class MotionControlContract:
     def test_stale_encoder_stream_raises(self, mc):
         fresh_encoders(mc, after=mc.clock.now())
         mc.stale_after = 0.3
+        mc.reply_timeout = 0.5  # what a stale call waits for a fresh broadcast before it raises: the test's length
         mc.set_broadcast_policy([p.Periodic.STATUS])
         deadline = time.monotonic() + WAIT
         while True:

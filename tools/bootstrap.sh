@@ -13,7 +13,7 @@ if [ ! -x .venv/bin/python ]; then
 fi
 # Reinstall when a dependency is missing or an entry point (python-can interfaces, simulator models) is not
 # registered yet.
-check='import confsm, torch, mujoco, zenoh, can, cv2, icub_models, hypothesis, scipy, numba, cryptography, matplotlib, mcap, rerun, distributed, rosbags, foxglove, websockets, jsonschema, zenoh_ros2_sdk
+check='import confsm, torch, mujoco, zenoh, can, cv2, icub_models, hypothesis, scipy, numba, cryptography, matplotlib, mcap, rerun, distributed, rosbags, foxglove, websockets, jsonschema, zenoh_ros2_sdk, xdist
 from importlib.metadata import entry_points
 assert {"zenoh", "faulty"} <= set(entry_points(group="can.interface").names)
 assert {"james", "icub", "pantilt"} <= set(entry_points(group="confsm.sim_models").names)'
@@ -26,7 +26,7 @@ say "upgrading pip"
 say "installing torch==2.13.0 (the CPU build where pip's index has it)"
 .venv/bin/pip install --quiet "torch==2.13.0"
 say "installing confsm (editable) with [all]: numpy, python-can, eclipse-zenoh, opencv, scipy, cantools (base);"
-say "  mujoco, icub-models [sim]; numba, matplotlib [learn]; pytest, hypothesis, ruff [dev]; mcap, rerun-sdk [tools];"
+say "  mujoco, icub-models [sim]; numba, matplotlib [learn]; pytest, pytest-xdist, hypothesis, ruff [dev]; mcap, rerun-sdk [tools];"
 say "  dask[distributed] [cluster]; rosbags [ros2]; foxglove-sdk [foxglove]; zenoh-ros2-sdk, websockets [dev]"
 .venv/bin/pip install --quiet -e ".[all]"
 say "done: $(.venv/bin/python -c 'import torch, confsm; print("torch", torch.__version__, "confsm", confsm.__file__)')"
