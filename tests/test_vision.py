@@ -117,3 +117,48 @@ def test_thresholds_are_config():
         from_dict(MarkerConfig, {"hue_min": 400.0})
     with pytest.raises(ValueError, match="HxWx3 uint8"):
         detect_marker(np.zeros((H, W), np.uint8))
+
+
+def whole_frame_detection(rgb: np.ndarray, cfg: MarkerConfig) -> Detection | None:
+    """The detector as it was before it worked on the box around the mask: the opening and the blobs on the
+    whole frame (the reference that the box must equal to the bit)."""
+    import cv2
+
+    from confsm.envs.vision import marker_mask
+
+    mask = marker_mask(rgb, cfg)
+    if cfg.opening > 1:
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((cfg.opening, cfg.opening), np.uint8))
+    n, _, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    if n < 2:
+        return None
+    best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    area = int(stats[best, cv2.CC_STAT_AREA])
+    if area < cfg.min_area:
+        return None
+    x, y = (float(c) for c in centroids[best])
+    h, w = mask.shape
+    return Detection(x, y, (2 * x + 1) / w - 1, (2 * y + 1) / h - 1, area)
+
+
+@pytest.mark.parametrize("opening", [1, 3, 5])
+def test_the_detection_equals_the_whole_frame_one_to_the_bit(opening):
+    """Squares of the marker's colour anywhere (on the edges and corners, equal in size, touching), specks,
+    odd and tiny frame sizes: the box around the mask gives the whole frame's detection exactly."""
+    cfg = MarkerConfig(opening=opening, min_area=4)
+    rng = np.random.default_rng(opening)
+    green = (np.array(GREEN) * 255).astype(np.uint8)
+    found = 0
+    for k in range(600):
+        h, w = [(240, 320), (17, 23), (9, 9), (241, 321), (2, 3)][k % 5]
+        img = np.full((h, w, 3), rng.integers(0, 256, 3), np.uint8)
+        side = int(rng.integers(1, 9))
+        for _ in range(rng.integers(0, 5)):
+            y, x = int(rng.integers(-3, h)), int(rng.integers(-3, w))
+            img[max(0, y) : y + side, max(0, x) : x + side] = green  # often equal areas: the first one wins
+        if k % 3 == 0:
+            img[rng.random((h, w)) < 0.02] = green
+        got = detect_marker(img, cfg)
+        assert got == whole_frame_detection(img, cfg), (k, img.shape)
+        found += got is not None
+    assert found > 200  # the frames did hold markers

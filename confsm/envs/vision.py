@@ -76,15 +76,26 @@ def detect_marker(rgb: np.ndarray, cfg: MarkerConfig | None = None) -> Detection
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise ValueError(f"expected an HxWx3 uint8 RGB image, got shape {rgb.shape} dtype {rgb.dtype}")
     mask = marker_mask(rgb, cfg)
+    h, w = mask.shape
+    # The opening and the blobs on the box around the mask's pixels only, as on the whole frame to the bit:
+    # a margin past the kernel's reach, an even corner (the labelling's 2x2 blocks, so equal blobs keep
+    # their order), the centroid from the blob's exact pixel sums. Half the detection's time on an eye frame.
+    bx, by, bw, bh = cv2.boundingRect(mask)
+    if bw == 0:
+        return None
+    m = cfg.opening // 2 + 1
+    x0, y0 = max(0, bx - m) & ~1, max(0, by - m) & ~1
+    box = mask[y0 : min(h, by + bh + m), x0 : min(w, bx + bw + m)]
     if cfg.opening > 1:
-        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((cfg.opening, cfg.opening), np.uint8))
-    n, _, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        box = cv2.morphologyEx(box, cv2.MORPH_OPEN, np.ones((cfg.opening, cfg.opening), np.uint8))
+    n, _, stats, centroids = cv2.connectedComponentsWithStats(box, connectivity=8)
     if n < 2:
         return None
     best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
     area = int(stats[best, cv2.CC_STAT_AREA])
     if area < cfg.min_area:
         return None
-    x, y = (float(c) for c in centroids[best])
-    h, w = mask.shape
+    # OpenCV's centroid is (sum of the pixels' x) / area in double: the sums are whole numbers, recovered here.
+    x = (round(float(centroids[best, 0]) * area) + area * x0) / area
+    y = (round(float(centroids[best, 1]) * area) + area * y0) / area
     return Detection(x, y, (2 * x + 1) / w - 1, (2 * y + 1) / h - 1, area)
