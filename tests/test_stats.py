@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from scipy import stats
 
 from confsm.evaluation.stats import sign_flip_test
 
@@ -67,3 +68,39 @@ def test_random_patterns_beyond_max_exact_are_seeded():
     assert sign_flip_test(d, max_exact=4, draws=2000, seed=1) == a
     exact = sign_flip_test(d)["p_two_sided"]
     assert abs(a["p_two_sided"] - exact) < 0.05  # 2000 draws: within a few standard errors
+
+
+def test_the_exact_tests_give_scipys_p_values():
+    """The exact tests enumerate the sign patterns themselves (scipy's exact enumeration costs seconds per
+    p-value at 20 pairs): every p-value equals scipy.stats.permutation_test's on the mean and
+    scipy.stats.wilcoxon's (by permutation) on the signed ranks, ties, zeros and whole numbers included."""
+    rng = np.random.default_rng(11)
+    for k in range(60):
+        n = 2 + k % 9
+        d = rng.normal(0.3, 1.0, n)
+        d = np.round(d) if k % 3 == 0 else np.round(d, 1) if k % 3 == 1 else d
+        for ranks in (False, True):
+            got = sign_flip_test(d, ranks=ranks)
+            dd = d[d != 0] if ranks else d
+            if len(dd) < 2:
+                continue
+            for alt, key in (("two-sided", "p_two_sided"), ("greater", "p_greater")):
+                if ranks:
+                    method = stats.PermutationMethod(n_resamples=2 ** len(dd), random_state=0)
+                    want = stats.wilcoxon(dd, alternative=alt, method=method).pvalue
+                else:
+                    want = stats.permutation_test(
+                        (dd,), np.mean, permutation_type="samples", n_resamples=2 ** len(dd), alternative=alt
+                    ).pvalue
+                assert got[key] == want, (d.tolist(), ranks, alt)
+
+
+def test_twenty_pairs_are_tested_exactly_on_all_their_sign_patterns():
+    d = np.random.default_rng(20).normal(0.25, 1.0, 20)
+    signs = 1.0 - 2 * ((np.arange(2**20)[:, None] >> np.arange(20)) & 1)  # all 2^20 patterns, brute force
+    means = signs @ d / 20
+    t = sign_flip_test(d)
+    assert t["exact"] and t["p_min"] == 2 / 2**20
+    tol = abs(d.mean()) * 100 * np.finfo(float).eps
+    assert t["p_greater"] == np.mean(means >= d.mean() - tol)
+    assert t["p_two_sided"] == min(1.0, 2 * min(np.mean(means <= d.mean() + tol), t["p_greater"]))

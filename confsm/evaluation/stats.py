@@ -5,7 +5,9 @@ metric was measured) and aggregated over seeds (`aggregate`). `samples_to_thresh
 where a curve comes down to a threshold. The paired test (`sign_flip_test`) takes the per-seed
 differences between two arms: an exact sign-flip permutation test on the differences
 (`scipy.stats.permutation_test`, paired samples), or on their signed ranks (the Wilcoxon
-signed-rank test, `scipy.stats.wilcoxon`, as a permutation test so that ties are exact too).
+signed-rank test, `scipy.stats.wilcoxon`, as a permutation test so that ties are exact too). The exact
+tests enumerate the sign patterns here, with scipy's rule and its p-values (tests/test_stats.py): scipy's
+own enumeration takes seconds per p-value at 20 seeds, and a comparison makes hundreds.
 """
 
 from __future__ import annotations
@@ -54,13 +56,43 @@ def _p_value(d: np.ndarray, ranks: bool, alternative: str, resamples: int, seed:
     """The sign-flip (or, with `ranks`, Wilcoxon signed-rank) p-value of the nonzero-length `d`."""
     if len(d) == 1:  # scipy wants two observations; one pair has two sign patterns, d and -d
         return 0.5 if alternative == "greater" and d[0] > 0 else 1.0
+    # A sign flip leaves |d|, and so its ranks, as they are: each pair adds one of two values to the statistic.
+    # The mean adds -d_i or d_i to the sum (divided by n at the end, as np.mean does: whole numbers stay
+    # exact); the signed-rank statistic scipy.stats.wilcoxon tests by permutation, the sum of the ranks of
+    # |d| where d > 0, adds 0 or rank_i.
+    r = stats.rankdata(np.abs(d))
     if ranks:
-        method = stats.PermutationMethod(n_resamples=resamples, random_state=seed)
-        return float(stats.wilcoxon(d, alternative=alternative, method=method).pvalue)
-    res = stats.permutation_test(
-        (d,), np.mean, permutation_type="samples", n_resamples=resamples, alternative=alternative, random_state=seed
-    )
-    return float(res.pvalue)
+        observed, lo, hi, scale = float(np.sum((d > 0) * r)), np.zeros(len(d)), r, 1.0
+    else:
+        observed, lo, hi, scale = float(np.mean(d)), -d, d, float(len(d))
+    if resamples < 2 ** len(d):  # too many patterns: scipy draws `resamples` of them
+
+        def statistic(x: np.ndarray, axis: int = -1) -> np.ndarray:
+            x = np.moveaxis(x, axis, -1)
+            return np.sum((x > 0) * r, axis=-1) if ranks else np.mean(x, axis=-1)
+
+        res = stats.permutation_test(
+            (d,), statistic, permutation_type="samples", vectorized=True, n_resamples=resamples,
+            alternative=alternative, random_state=seed,
+        )  # fmt: skip
+        return float(res.pvalue)
+    # Exact: the statistic under all 2^n sign patterns, as the sums of a pattern of each half (2^(n/2) each,
+    # added pairwise), and scipy.stats.permutation_test's rule on them (its tolerance for equal values
+    # included). scipy itself enumerates the patterns in Python: seconds per p-value at 20 pairs.
+    half = len(d) // 2
+    null = np.add.outer(_pattern_sums(lo[:half], hi[:half]), _pattern_sums(lo[half:], hi[half:])).ravel() / scale
+    gamma = abs(observed) * np.finfo(float).eps * 100
+    less, greater = int(np.count_nonzero(null <= observed + gamma)), int(np.count_nonzero(null >= observed - gamma))
+    count = {"less": less, "greater": greater, "two-sided": 2 * min(less, greater)}[alternative]
+    return min(1.0, count / len(null))
+
+
+def _pattern_sums(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The sum of one of (lo_i, hi_i) for each i, over all 2^len choices."""
+    sums = np.zeros(1)
+    for a, b in zip(lo, hi, strict=True):
+        sums = np.concatenate([sums + a, sums + b])
+    return sums
 
 
 def samples_to_threshold(x: Sequence[float | None], y: Sequence[float | None], threshold: float) -> float | None:
