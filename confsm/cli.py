@@ -99,11 +99,11 @@ def _importing(frame: FrameType | None) -> bool:
 
 
 def _keeping_a_lock(frame: FrameType | None) -> bool:
-    """The main thread is in threading's own code, other than blocked waiting: `Condition.__enter__` after its
-    lock was taken and before the `with` body that releases it, a wait between giving its lock back and the
-    `try` that retakes it. Blocked in a wait's or a join's acquire, an exception is safe (their `try` restores
-    the lock), and is what ends a long wait."""
-    if frame is None or frame.f_code.co_filename != threading.__file__:
+    """The main thread is in threading's or logging's own code, other than blocked waiting: `Condition.__enter__`
+    after its lock was taken and before the `with` body that releases it, a wait between giving its lock back
+    and the `try` that retakes it, `logging.Handler.acquire` before `handle`'s `try`. Blocked in a wait's or a
+    join's acquire, an exception is safe (their `try` restores the lock), and is what ends a long wait."""
+    if frame is None or frame.f_code.co_filename not in (threading.__file__, logging.__file__):
         return False
     line = linecache.getline(frame.f_code.co_filename, frame.f_lineno)
     return not (frame.f_code.co_name in ("wait", "_wait_for_tstate_lock") and "acquire(" in line)

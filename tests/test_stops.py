@@ -270,3 +270,33 @@ def test_a_stop_signal_never_lands_between_taking_a_lock_and_the_with_that_relea
     plain.notify_all()
     plain.release()
     waiter.join(WAIT)
+
+
+def test_a_stop_signal_never_lands_while_a_log_handler_holds_its_lock(monkeypatch):
+    """`logging.Handler.handle` takes the handler's lock in `acquire()` before its `try`: raised there, the lock
+    would stay held and every other thread's next log line would wait forever."""
+    import logging
+
+    again: list[int] = []
+    monkeypatch.setattr(cli, "_again", again.append)
+    monkeypatch.setattr(cli, "_raised", [])
+    taken = threading.RLock()
+
+    class Lock:
+        def acquire(self) -> None:
+            taken.acquire()
+            cli._interrupt(signal.SIGINT, sys._getframe(1))  # logging's Handler.acquire, the lock now held
+
+        def release(self) -> None:
+            taken.release()
+
+    class Quiet(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            pass
+
+    handler = Quiet()
+    handler.lock = Lock()
+    handler.handle(logging.LogRecord("t", logging.INFO, __file__, 1, "a line", None, None))
+    assert again == [signal.SIGINT]
+    assert taken.acquire(blocking=False)  # not held by anyone: this thread takes it once, afresh
+    taken.release()
