@@ -13,7 +13,7 @@ own enumeration takes seconds per p-value at 20 seeds, and a comparison makes hu
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -60,17 +60,16 @@ def _p_value(d: np.ndarray, ranks: bool, alternative: str, resamples: int, seed:
     # The mean adds -d_i or d_i to the sum (divided by n at the end, as np.mean does: whole numbers stay
     # exact); the signed-rank statistic scipy.stats.wilcoxon tests by permutation, the sum of the ranks of
     # |d| where d > 0, adds 0 or rank_i.
-    r = stats.rankdata(np.abs(d))
+    statistic: Callable[..., Any] = np.mean
     if ranks:
+        r = stats.rankdata(np.abs(d))
         observed, lo, hi, scale = float(np.sum((d > 0) * r)), np.zeros(len(d)), r, 1.0
+
+        def statistic(x: np.ndarray, axis: int = -1) -> np.ndarray:
+            return np.sum((np.moveaxis(x, axis, -1) > 0) * r, axis=-1)
     else:
         observed, lo, hi, scale = float(np.mean(d)), -d, d, float(len(d))
     if resamples < 2 ** len(d):  # too many patterns: scipy draws `resamples` of them
-
-        def statistic(x: np.ndarray, axis: int = -1) -> np.ndarray:
-            x = np.moveaxis(x, axis, -1)
-            return np.sum((x > 0) * r, axis=-1) if ranks else np.mean(x, axis=-1)
-
         res = stats.permutation_test(
             (d,), statistic, permutation_type="samples", vectorized=True, n_resamples=resamples,
             alternative=alternative, random_state=seed,
