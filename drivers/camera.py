@@ -165,7 +165,10 @@ def decode_frame(data: bytes) -> Frame:
 class CameraPublisher(Closing):
     """Publishes one camera's frames on `<robot>/cam/<name>/image` and answers `<robot>/cam/<name>/info`.
 
-    Congestion control is DROP: a slow subscriber loses frames, it never blocks the camera.
+    Congestion control is DROP: a slow subscriber loses frames, it never blocks the camera. A frame a lockstep
+    learner waits for (`publish(..., awaited=True)`) goes out with BLOCK instead: the world stands still until it
+    arrives, so dropping it saves nothing and costs the learner's barrier (`drivers.clock.BARRIER_TIMEOUT`) and
+    the run's determinism (Zenoh drops a frame its queue cannot take within a few ms, as on a loaded machine).
     With `cfg.drop` > 0 (fault injection) that share of frames is lost here, seeded by `cfg.drop_seed`:
     a lost frame takes its sequence number (subscribers see the gap) and is counted in `dropped`.
     The session belongs to the caller; `close()` undeclares what this object declared.
@@ -187,6 +190,10 @@ class CameraPublisher(Closing):
         self._pub = session.declare_publisher(
             image_key(robot, name), congestion_control=zenoh.CongestionControl.DROP, express=True
         )
+        # Zenoh sets congestion control per publisher, not per put: the awaited frames have their own.
+        self._awaited = session.declare_publisher(
+            image_key(robot, name), congestion_control=zenoh.CongestionControl.BLOCK, express=True
+        )
         self._info_json = json.dumps(asdict(self.info))
         self._queryable = session.declare_queryable(info_key(robot, name), self._on_query)
 
@@ -204,9 +211,9 @@ class CameraPublisher(Closing):
         """Whether any subscriber matches now (a simulator may skip rendering while nobody watches)."""
         return self._pub.matching_status.matching
 
-    def publish(self, rgb: np.ndarray, stamp: float) -> int:
+    def publish(self, rgb: np.ndarray, stamp: float, awaited: bool = False) -> int:
         """Send one HxWx3 uint8 RGB frame captured at `stamp` (robot clock); returns its sequence number (a
-        dropped frame has one too)."""
+        dropped frame has one too). `awaited`: a lockstep learner waits for it, Zenoh must not drop it."""
         cfg = self.cfg
         rendered_in_place = rgb is self._pixels  # our own buffer: shape and dtype are right, skip the check
         if not rendered_in_place:
@@ -216,6 +223,7 @@ class CameraPublisher(Closing):
             if cfg.drop and self._drops.random() < cfg.drop:
                 self.dropped += 1
                 return self._seq
+            pub = self._awaited if awaited else self._pub
             if cfg.encoding == "rgb8":
                 n = self._pixels.nbytes
                 _HEADER.pack_into(
@@ -223,9 +231,9 @@ class CameraPublisher(Closing):
                 )
                 if not rendered_in_place:
                     self._pixels[...] = rgb
-                self._pub.put(self._buf)
+                pub.put(self._buf)
             else:
-                self._pub.put(encode_frame(self._seq, stamp, rgb, cfg.encoding, cfg.jpeg_quality))
+                pub.put(encode_frame(self._seq, stamp, rgb, cfg.encoding, cfg.jpeg_quality))
             return self._seq
 
     def get_state(self) -> dict:
@@ -247,6 +255,7 @@ class CameraPublisher(Closing):
                 self.cfg.drop,
             )
         self._queryable.undeclare()
+        self._awaited.undeclare()
         self._pub.undeclare()
 
 

@@ -248,8 +248,9 @@ class SimBridge:
         publisher dropped, `CameraConfig.drop`, never arrives)."""
         return sum(self.stats.frames.values()) - sum(pub.dropped for pub in self.cameras.values())
 
-    def _publish_frame(self, name: str, pub: CameraPublisher) -> None:
-        pub.publish(self.world.render(name, out=pub.buffer), self.epoch + self.world.time)  # in place: no copy
+    def _publish_frame(self, name: str, pub: CameraPublisher, awaited: bool = False) -> None:
+        """Render in place (no copy) and publish; `awaited`: a lockstep client waits for it (never dropped)."""
+        pub.publish(self.world.render(name, out=pub.buffer), self.epoch + self.world.time, awaited)
         self.stats.frames[name] += 1
 
     # ------------------------------------------------------------ the world's state
@@ -463,7 +464,7 @@ class SimBridge:
                 frame = False
                 for name, pub in self._due():
                     if name in awaited:
-                        self._publish_frame(name, pub)
+                        self._publish_frame(name, pub, awaited=True)
                         frame = True
                     else:
                         stats.skipped[name] += 1

@@ -29,6 +29,7 @@ from drivers.camera_config import CameraConfig
 from drivers.clock import Clock, ClockPublisher
 from drivers.robot import RobotConfig
 from drivers.robot_client import RobotClient
+from drivers.zenoh_session import ZenohConfig, open_session
 
 W, H = 320, 240
 
@@ -484,3 +485,39 @@ def test_a_seeded_drop_loses_that_share_of_frames_and_the_subscriber_sees_the_ga
         assert _publish_counting_drops(other, n) != lost
     with pytest.raises(ValueError, match="drop"):
         CameraConfig(drop=1.0).validate()
+
+
+@pytest.mark.parametrize("awaited", [True, False])
+def test_a_frame_a_lockstep_learner_awaits_is_never_dropped_by_a_congested_link(zenoh_endpoint, session, awaited):
+    """Across TCP, a subscriber that cannot keep up fills Zenoh's queue: a camera's frames are dropped (DROP: it
+    never blocks), but the frames a lockstep world publishes for a waiting learner (`awaited`) wait for the
+    queue and all arrive: a dropped one would cost the learner its barrier and the run its determinism."""
+    n = 500  # 115 MB of 320x240 frames: far more than the sockets and Zenoh's queues hold (about 60 MB here)
+    release, got = threading.Event(), []
+
+    def held(sample) -> None:
+        release.wait(10)  # Zenoh's receiving thread stops here, so the link backs up
+        got.append(parse_header(bytes(sample.payload))[0])
+
+    with (
+        contextlib.closing(open_session(ZenohConfig(connect=[zenoh_endpoint]))) as far,
+        CameraPublisher(session, ROBOT, "eye", CameraConfig(width=W, height=H)) as pub,
+    ):
+        sub = far.declare_subscriber(image_key(ROBOT, "eye"), held)
+        try:
+            wait_until(lambda: pub.subscribed)
+            sender = threading.Thread(target=lambda: [pub.publish(pub.buffer, i + 1.0, awaited) for i in range(n)])
+            sender.start()
+            sender.join(1.0)  # BLOCK holds it here; released before Zenoh closes a link blocked for 5 s
+            release.set()
+            sender.join(10)
+            assert not sender.is_alive()
+            if awaited:
+                wait_until(lambda: len(got) == n, timeout=10)
+                assert got == list(range(1, n + 1))
+            else:  # once sent, a frame not queued is gone: fewer arrive whenever they do
+                time.sleep(0.5)
+                assert 0 < len(got) < n and got == sorted(got)
+        finally:
+            release.set()
+            sub.undeclare()
