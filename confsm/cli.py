@@ -211,7 +211,7 @@ def run_learner(args: argparse.Namespace, embedded: bool) -> int:
                 envs = open_environments(exp, exp_path, robot_over, embedded, stack, world_state, robot)
                 where = f"robot {robot.name} connected" if robot is not None else f"{exp.environment} environment up"
                 print(f"confsm: {where}, task(s) {', '.join(envs)}", file=sys.stderr, flush=True)
-                evaluators = make_evaluators(exp, heldouts, envs, out, progress=progress.say)
+                evaluators = make_evaluators(exp, heldouts, envs, out, progress.say, (exp_path, args.set))
                 if args.record:
                     _start_record(args.record, robot, stack, out / STORE, envs.world, exp)
                 if args.view:

@@ -247,6 +247,11 @@ class EvaluationConfig:
     tolerance: float | None = None
     every: int = 1
     settle_steps: int = 5
+    # Beyond the paper (issue #27): `beside` N > 0 adds the reaching trials of every N-th epoch the run does not
+    # reach at itself, run on a twin of the run's environments in another process from that epoch's checkpoint
+    # (`confsm.evaluation.beside`): a learning curve that leaves the run's robot, steps and samples untouched
+    # and costs its wall time almost nothing on a second core. A simulated robot only (a real one has no twin).
+    beside: int = 0
     # Beyond the paper (issue #16): `workspace_targets` > 0 adds the workspace evaluation of a planar
     # arm (`confsm.evaluation.metrics.WorkspaceEvaluator`): targets uniform over the reachable workspace, each
     # reached from the rest posture `home` in `workspace_steps` steps; error = distance from the target
@@ -276,6 +281,8 @@ class EvaluationConfig:
             raise ValueError("babbling_steps, targets, horizon, prediction_samples and steps >= 1")
         if self.every < 1 or self.settle_steps < 1:
             raise ValueError("every >= 1 and settle_steps >= 1")
+        if self.beside < 0:
+            raise _config.ConfigError("", "beside", "0 (none) or every how many epochs, >= 1", self.beside)
         if self.tolerance is not None and self.tolerance <= 0:
             raise ValueError("a positive tolerance")
         for name in self.kinds():

@@ -1,11 +1,15 @@
 """Teardown helpers shared by the classes that hold resources: the `with` protocol of anything with a
-`close()`, releasing resources held in optional attributes, and the daemons' stop on SIGINT or SIGTERM."""
+`close()`, releasing resources held in optional attributes, the daemons' stop on SIGINT or SIGTERM, and a child
+process that ends with its parent."""
 
 from __future__ import annotations
 
+import ctypes
 import os
 import signal
+import sys
 import threading
+from collections.abc import Callable
 from typing import TypeVar
 
 _C = TypeVar("_C", bound="Closing")
@@ -65,3 +69,17 @@ def stop_on_signals(*signals: int) -> SignalStop:
 
     threading.Thread(target=watch, name="signals", daemon=True).start()
     return stop
+
+
+def die_with_parent() -> Callable[[], None] | None:
+    """A `preexec_fn` that has Linux kill the child when the thread that started it dies (`PR_SET_PDEATHSIG`): a
+    run whose cluster worker was killed must not go on writing its folder next to the resubmitted one, nor a run's
+    twin (`confsm.evaluation.beside`) outlive a killed run. None elsewhere."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl  # resolved here, not between fork and exec
+    except (OSError, AttributeError):
+        return None
+    pr_set_pdeathsig, sigkill = 1, int(signal.SIGKILL)
+    return lambda: prctl(pr_set_pdeathsig, sigkill, 0, 0, 0) and None

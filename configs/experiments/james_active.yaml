@@ -37,6 +37,7 @@ tasks:
       give_up_after_clipped: 2
     # Held-out reaching (issue #16): 16 targets far apart over the image, each reached from the rest pose
     # in 10 closed-loop S-space commands (a scripted servo needs at most 9: heldout/james_reach_rest.npz,
-    # `confsm heldout`), at epochs 0 and 20: each evaluation is 16 x (1 + 10) = 176 motions of robot
-    # time; `--set tasks.reach.evaluation.every=2` for learning curves.
-    evaluation: {heldout: heldout/james_reach_rest.npz, start: rest, targets: 16, steps: 10, every: 20}
+    # `confsm heldout`). The run reaches at epochs 0 and 20 itself, each evaluation 16 x (1 + 10) = 176
+    # motions of robot time; at 5, 10 and 15 a twin of the robot beside it does (`beside`: another process,
+    # from those epochs' checkpoints; the run's samples are as without it, issue #27).
+    evaluation: {heldout: heldout/james_reach_rest.npz, start: rest, targets: 16, steps: 10, every: 20, beside: 5}

@@ -155,12 +155,15 @@ def compare(
     ref = reference or next((n for n in ("passive", "random") if n in names), names[0])
     if ref not in names:
         raise ValueError(f"reference arm {ref!r} is not among the arms {names}")
+    # The curves compared are the runs' own evaluations (`every`, the same for every arm): no twin beside each run
+    # (`evaluation.beside` adds points, not speed, to a comparison's throughput), unless `--set` asks for one.
+    alone = {a.name: [f"tasks.{t}.evaluation.beside=0" for t in load_experiment(a.experiment).tasks] for a in arms}
     specs = [
         RunSpec(
             a.name,
             s,
             a.experiment,
-            [*a.overrides, *extra],
+            [*alone[a.name], *a.overrides, *extra],
             out / "runs" / a.name / f"seed_{s}",
             out / "logs" / f"{a.name}_seed_{s}.log",
         )  # fmt: skip

@@ -22,6 +22,7 @@ Evaluators are named per task in `evaluation.kind`, as environments are: a built
 from __future__ import annotations
 
 import io
+import logging
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
@@ -42,10 +43,13 @@ from confsm.run.progress import Progress
 from drivers.config import ConfigError
 from drivers.robot import load_object
 
+log = logging.getLogger(__name__)
+
 if TYPE_CHECKING:
     from confsm.config import ExperimentConfig
     from confsm.core.env import Environment, WorkspaceEnvironment
     from confsm.core.learner import TaskLearner
+    from confsm.evaluation.beside import BesideEvaluator
 
 
 def closed_loop(
@@ -253,7 +257,7 @@ class HeldOutEvaluator(Evaluator):
         ho = self.heldouts.get(name)
         if ho is None:
             return {}
-        ev, dist = task.evaluation, state_distance(task)
+        dist = state_distance(task)
         if name not in self._reachable:
             self._reachable[name] = reachable_cells(ho.states, learner.control)
         reach = self._reachable[name]
@@ -266,40 +270,62 @@ class HeldOutEvaluator(Evaluator):
             "heldout_prediction_confidence_coverage": confidence_coverage(learner.prediction.values, reach),
         }
         trials = None
-        if epoch % ev.every == 0 or epoch == self.cfg.epochs:
-            others = {n: self.envs[n] for n in ho.scene if n in self.envs}
-            saved = {n: e.joint_positions() for n, e in others.items()}
-            n_trials, t0 = len(ho.targets), time.monotonic()
-            bar = Progress(self.progress is not None)
-            if self.progress is not None:
-                self.progress(
-                    f"confsm: held-out evaluation of {name}, epoch {epoch}: "
-                    f"{n_trials} reaching trials, {ev.steps} steps each"
-                )
-            try:
-                trials = reach_trials(
-                    env,
-                    learner.models.control,
-                    ho,
-                    ev.steps,
-                    command_box(task.motor),
-                    dist,
-                    others,
-                    self._settle(name),
-                    on_trial=lambda i, n: bar.live(f"  held-out {name}: trial {i + 1}/{n}"),
-                )
-            finally:
-                for n, e in others.items():
-                    e.move_to(saved[n])
+        if self.reaches(name, epoch):
+            trials = self.trials(learner, env, epoch)
             out.update(trials.summary(tolerance(task)))
-            if self.progress is not None:
-                bar.line(
-                    f"confsm: held-out evaluation of {name}, epoch {epoch}: done in {time.monotonic() - t0:.1f} s, "
-                    f"reach error {out['heldout_reach_error']:.2f}"
-                )
         if self.out_dir is not None:
             self._write(name, epoch, ho, learner, trials)
         return out
+
+    def reaches(self, name: str, epoch: int) -> bool:
+        """Whether the run's own evaluation of `name` at its epoch `epoch` runs the reaching trials (`every`)."""
+        return epoch % self.cfg.tasks[name].evaluation.every == 0 or epoch == self.cfg.epochs
+
+    def reaching(self, learner: TaskLearner, env: Environment, epoch: int) -> dict[str, Any]:
+        """Only the reaching trials of `learner`'s task at its epoch `epoch` (`confsm.evaluation.beside`'s twin):
+        their metrics, the trials written with the prediction arrays as `__call__` writes them."""
+        name, ho = learner.name, self.heldouts[learner.name]
+        self._learners[name] = learner
+        trials = self.trials(learner, env, epoch)
+        if self.out_dir is not None:
+            self._write(name, epoch, ho, learner, trials)
+        return trials.summary(tolerance(learner.cfg))
+
+    def trials(self, learner: TaskLearner, env: Environment, epoch: int) -> Trials:
+        """The held-out reaching trials of `learner`'s task from its set's starts (the other tasks' joints placed
+        for each and put back afterwards)."""
+        name, task, ho = learner.name, learner.cfg, self.heldouts[learner.name]
+        ev = task.evaluation
+        others = {n: self.envs[n] for n in ho.scene if n in self.envs}
+        saved = {n: e.joint_positions() for n, e in others.items()}
+        n_trials, t0 = len(ho.targets), time.monotonic()
+        bar = Progress(self.progress is not None)
+        if self.progress is not None:
+            self.progress(
+                f"confsm: held-out evaluation of {name}, epoch {epoch}: "
+                f"{n_trials} reaching trials, {ev.steps} steps each"
+            )
+        try:
+            trials = reach_trials(
+                env,
+                learner.models.control,
+                ho,
+                ev.steps,
+                command_box(task.motor),
+                state_distance(task),
+                others,
+                self._settle(name),
+                on_trial=lambda i, n: bar.live(f"  held-out {name}: trial {i + 1}/{n}"),
+            )
+        finally:
+            for n, e in others.items():
+                e.move_to(saved[n])
+        if self.progress is not None:
+            bar.line(
+                f"confsm: held-out evaluation of {name}, epoch {epoch}: done in {time.monotonic() - t0:.1f} s, "
+                f"reach error {float(trials.final_error.mean()):.2f}"
+            )
+        return trials
 
     def _write(self, name: str, epoch: int, ho: HeldOut, learner: TaskLearner, trials: Trials | None) -> None:
         from confsm.run.store import atomic_write_bytes
@@ -424,18 +450,34 @@ def make_evaluators(
     envs: Mapping[str, Environment],
     out_dir: str | Path | None = None,
     progress: Callable[[str], None] | None = None,
-) -> list[Evaluator]:
+    twin: tuple[Path, list[str]] | None = None,
+) -> list[Evaluator | BesideEvaluator]:
     """The evaluators for `run_experiment(..., evaluators=...)`: one per name the tasks' `evaluation.kind`
     give (checked by `check_evaluators`), each for the tasks naming it; `heldout` for those with a held-out
-    set in `heldouts` (none without). `progress(line)` is told when each held-out reaching evaluation
-    starts and ends."""
-    out: list[Evaluator] = []
+    set in `heldouts` (none without), and for those with `evaluation.beside` its twin in another process
+    (`confsm.evaluation.beside.BesideEvaluator`), composed from `twin` (the experiment file and the `--set` items
+    the run was composed from), which reads the checkpoints in `out_dir`. `progress(line)` is told when each
+    held-out reaching evaluation starts and ends."""
+    from confsm.evaluation import beside
+
+    out: list[Evaluator | beside.BesideEvaluator] = []
     for name, cls in check_evaluators(cfg, lambda task: declared(envs[task])).items():
         tasks = [task for task, t in cfg.tasks.items() if name in t.evaluation.kinds()]
         if issubclass(cls, HeldOutEvaluator):
             sets = {task: heldouts[task] for task in tasks if task in heldouts}
             if sets:
                 out.append(cls(cfg, sets, envs, out_dir, progress))
+            if not beside.wanted(cfg, set(sets)):
+                continue
+            if out_dir is None or twin is None:
+                raise ValueError("evaluation.beside: a twin needs the run folder and the experiment it comes from")
+            if beside.has_twin(cfg, getattr(envs, "world", None)):
+                out.append(beside.BesideEvaluator(cfg, set(sets), out_dir, twin, progress))
+            else:
+                (progress or log.warning)(
+                    "confsm: evaluation.beside: a real robot has no twin to reach on; held-out reaching only at the "
+                    "run's own evaluations (evaluation.every)"
+                )
             continue
         ev = cls(cfg, envs)
         out.append(ev if len(tasks) == len(cfg.tasks) else ForTasks(ev, tasks))

@@ -16,12 +16,10 @@ does that itself) and resumes from the run's store and last checkpoint.
 from __future__ import annotations
 
 import contextlib
-import ctypes
-import signal
 import subprocess
 import sys
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass
 from multiprocessing import get_context
@@ -30,6 +28,7 @@ from typing import TYPE_CHECKING, Any
 
 from confsm.compose import open_environments, split_overrides
 from confsm.run.folder import CHECKPOINTS, STORE, read_metrics
+from drivers.teardown import die_with_parent
 
 if TYPE_CHECKING:
     from confsm.config import ExperimentConfig
@@ -61,19 +60,6 @@ class RunSpec:
             return "done"
         started = (self.out / STORE).exists() or latest_checkpoint(self.out / CHECKPOINTS)
         return "partial" if started else "new"
-
-
-def _die_with_parent() -> Callable[[], None] | None:
-    """A `preexec_fn` that has Linux kill the child when the thread that started it dies (`PR_SET_PDEATHSIG`):
-    a run whose cluster worker was killed must not go on writing its folder next to the resubmitted one."""
-    if not sys.platform.startswith("linux"):
-        return None
-    try:
-        prctl = ctypes.CDLL(None, use_errno=True).prctl  # resolved here, not between fork and exec
-    except (OSError, AttributeError):
-        return None
-    pr_set_pdeathsig, sigkill = 1, int(signal.SIGKILL)
-    return lambda: prctl(pr_set_pdeathsig, sigkill, 0, 0, 0) and None
 
 
 class CliRunner:
@@ -110,7 +96,7 @@ class CliRunner:
                 if self._stopped:
                     raise RuntimeError("the comparison was interrupted")
                 proc = subprocess.Popen(
-                    cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent()
+                    cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, preexec_fn=die_with_parent()
                 )
                 self._live.add(proc)
             try:
@@ -172,7 +158,8 @@ class InProcessRunner:
         cfg = spec.config()
         with contextlib.ExitStack() as stack:
             envs = open_environments(cfg, spec.experiment, split_overrides(list(spec.overrides))[1], True, stack)
-            evaluators = make_evaluators(cfg, load_heldouts(cfg, spec.experiment), envs, spec.out)
+            twin = (spec.experiment, [f"seed={spec.seed}", *spec.overrides])  # as `config()` reads it
+            evaluators = make_evaluators(cfg, load_heldouts(cfg, spec.experiment), envs, spec.out, twin=twin)
             resume = spec.state() == "partial"
             run_experiment(
                 cfg, envs, spec.out, resume=resume, progress=False, evaluators=evaluators, threads=envs.threads

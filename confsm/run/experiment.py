@@ -73,6 +73,21 @@ class BindsLearners(Protocol):
     def bind(self, learners: Mapping[str, TaskLearner]) -> None: ...
 
 
+@runtime_checkable
+class LaterEvaluator(Protocol):
+    """An evaluator whose metrics of an epoch come later, from elsewhere (`confsm.evaluation.beside`: a twin of
+    the run's environments in another process, reading the run's checkpoints)."""
+
+    def after_checkpoint(self, plan: EpochPlan) -> None:
+        """The checkpoint of epoch `plan.epoch` is written."""
+
+    def results(self, wait: bool) -> list[tuple[int, dict[str, dict]]]:
+        """(epoch, {task: metrics}) of what came back; with `wait`, of everything handed out."""
+
+    def close(self, now: bool) -> None:
+        """Let it go (`now`: the run failed or was stopped, nothing more is wanted of it)."""
+
+
 def _plain(v: Any) -> Any:
     """JSON- and weights_only-safe values (numpy scalars and arrays to Python)."""
     if isinstance(v, Mapping):
@@ -118,7 +133,8 @@ class _Run:
         self.folder = RunFolder(out_dir)
         self.out = self.folder.out
         self.progress = Progress(progress)
-        self.evaluators = list(evaluators)
+        self.later = [ev for ev in evaluators if isinstance(ev, LaterEvaluator)]
+        self.evaluators = [ev for ev in evaluators if not isinstance(ev, LaterEvaluator)]
         self.learners = make_learners(cfg)
         for ev in self.evaluators:
             if isinstance(ev, BindsLearners):
@@ -192,6 +208,22 @@ class _Run:
                 env.move_to(q)  # exploration goes on from where it was
             out[name] = res
         return out
+
+    def hand_on(self, plan: EpochPlan) -> None:
+        """Epoch `plan.epoch`'s checkpoint to the later evaluators, and what they gave back into the metrics."""
+        for ev in self.later:
+            ev.after_checkpoint(plan)
+        self.take_back(wait=False)
+
+    def take_back(self, wait: bool) -> None:
+        """The later evaluators' metrics into their epochs' lines (metrics.jsonl rewritten when any came)."""
+        came = [got for ev in self.later for got in ev.results(wait)]
+        for epoch, tasks in came:
+            line = next(m for m in self.metrics if m["epoch"] == epoch)
+            for name, got in tasks.items():
+                line["tasks"][name].update(_plain(got))
+        if came:
+            self.folder.write_metrics(self.metrics)
 
     def record(self, plan: EpochPlan, explore_s: float, learn_s: dict[str, float], eval_s: float, evals: dict) -> dict:
         epoch = plan.epoch
@@ -282,9 +314,11 @@ def run_experiment(
     run = _Run(cfg, envs, out_dir, progress, evaluators, threads or FreeThreads(), robot, world)
     torch_threads = torch.get_num_threads()
     torch.set_num_threads(1)  # small matrices: threading costs more than it gives
-    running = contextlib.ExitStack()
+    running, done = contextlib.ExitStack(), False
     try:
         first, started, again = run.open(resume)
+        for epoch in range(first):  # a resumed run's later evaluators go through its epochs from the first again
+            run.hand_on(cfg.plan(epoch))
         running.enter_context(while_running())
         for epoch in range(first, cfg.total_epochs + 1):
             if not (epoch == first and any(started.values())):
@@ -304,16 +338,21 @@ def run_experiment(
             evals = run.evaluate(plan)
             line = run.record(plan, t1 - t0, learn_s, time.perf_counter() - t2, evals)
             run.report(line)
+            run.hand_on(plan)
+        run.take_back(wait=True)
         if cfg.figures:
             from confsm.run.figures import write_run_figures  # matplotlib only when figures are written
 
             write_run_figures(run.out)
+        done = True
         return run.metrics
     except Exception:
         if robot is not None:
             robot.check()  # what failed after the robot vanished (a wait timing out): the robot is gone
         raise
     finally:
+        for ev in run.later:
+            ev.close(now=not done)
         running.close()
         torch.set_num_threads(torch_threads)
         run.folder.close()
