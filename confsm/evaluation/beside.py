@@ -21,7 +21,6 @@ the run waits for the last ones before it draws its figures.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import queue
 import subprocess
@@ -84,11 +83,11 @@ class BesideEvaluator:
 
     def after_checkpoint(self, plan: EpochPlan) -> None:
         """Epoch `plan.epoch`'s checkpoint is written: its due reaching trials go to the twin."""
+        if self._proc is None:
+            self._start()  # at the first checkpoint: its start-up (imports, its world) overlaps the run's epochs
         tasks = due(self.cfg, self.tasks, plan)
         if not tasks:
             return
-        if self._proc is None:
-            self._start()
         assert self._proc is not None and self._proc.stdin is not None
         try:
             self._proc.stdin.write(json.dumps({"epoch": plan.epoch, "own": tasks}) + "\n")
@@ -119,21 +118,14 @@ class BesideEvaluator:
                     )
         return out
 
-    def close(self, now: bool = False) -> None:
-        """End the twin: the end of its input (it closes its environments and exits), then a kill if it has not
-        gone within 10 s; `now`: the kill at once (the run failed or was stopped: nothing more is wanted)."""
+    def close(self) -> None:
+        """End the twin, at once: everything it was handed is back or no longer wanted, and what it holds is a
+        scratch copy of the run's world in its own process (its orderly teardown, 0.7 s, would be the run's)."""
         proc, self._proc = self._proc, None
-        if proc is None:
-            return
-        if now:
-            proc.kill()
-        with contextlib.suppress(OSError):
-            proc.stdin.close()  # type: ignore[union-attr]
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
+        if proc is not None:
             proc.kill()
             proc.wait()
+            proc.stdin.close()  # type: ignore[union-attr]
 
     def _start(self) -> None:
         cmd = [sys.executable, "-m", "confsm.evaluation.twin", str(self.run_dir), str(self.experiment), *self.overrides]

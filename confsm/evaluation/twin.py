@@ -49,7 +49,14 @@ def twin(run_dir: Path, experiment: Path, overrides: list[str], jobs: Any, out: 
 
 def main(argv: list[str]) -> int:
     """`python -m confsm.evaluation.twin RUN_DIR EXPERIMENT [KEY=VALUE ...]`: results on stdout, everything else on
-    stderr. It renders as the run does: `confsm`'s `RENDERING` is in the environment it inherits."""
+    stderr. It renders as `confsm` does (`confsm.cli.RENDERING`, where the environment does not say otherwise)."""
+    from confsm.cli import RENDERING
+
+    for name, value in RENDERING.items():
+        os.environ.setdefault(name, value)
+    # Beside, not against: where the run and its twin want the same core, the run's threads get it (the twin
+    # catches up while the run learns, and the run waits at its end only for what is still out).
+    os.nice(10)
     out = os.fdopen(os.dup(1), "w")
     os.dup2(2, 1)  # a library's print must not land in the results
     try:

@@ -84,8 +84,8 @@ class LaterEvaluator(Protocol):
     def results(self, wait: bool) -> list[tuple[int, dict[str, dict]]]:
         """(epoch, {task: metrics}) of what came back; with `wait`, of everything handed out."""
 
-    def close(self, now: bool) -> None:
-        """Let it go (`now`: the run failed or was stopped, nothing more is wanted of it)."""
+    def close(self) -> None:
+        """Let it go: the run ended (what was handed out came back) or failed or was stopped."""
 
 
 def _plain(v: Any) -> Any:
@@ -314,7 +314,7 @@ def run_experiment(
     run = _Run(cfg, envs, out_dir, progress, evaluators, threads or FreeThreads(), robot, world)
     torch_threads = torch.get_num_threads()
     torch.set_num_threads(1)  # small matrices: threading costs more than it gives
-    running, done = contextlib.ExitStack(), False
+    running = contextlib.ExitStack()
     try:
         first, started, again = run.open(resume)
         for epoch in range(first):  # a resumed run's later evaluators go through its epochs from the first again
@@ -344,7 +344,6 @@ def run_experiment(
             from confsm.run.figures import write_run_figures  # matplotlib only when figures are written
 
             write_run_figures(run.out)
-        done = True
         return run.metrics
     except Exception:
         if robot is not None:
@@ -352,7 +351,7 @@ def run_experiment(
         raise
     finally:
         for ev in run.later:
-            ev.close(now=not done)
+            ev.close()
         running.close()
         torch.set_num_threads(torch_threads)
         run.folder.close()
