@@ -593,13 +593,13 @@ def user_error(e: Exception, command: str) -> str | None:
     extra), else None. The error types are imported here, not at start: `confsm --help` stays fast."""
     from confsm.run.folder import RunFolderError
     from drivers.can.bus import BusOpenError
-    from drivers.can.motion_control import NotCommander
+    from drivers.can.motion_control import MotionControlError
     from drivers.config import ConfigError
     from drivers.extras import extra_for
 
     if isinstance(e, ConfigError):
         return f"confsm: config error: {e}"
-    if isinstance(e, (RunFolderError, BusOpenError, NotCommander)):
+    if isinstance(e, (RunFolderError, BusOpenError, MotionControlError)):  # a part or joint: boards, wiring, a claim
         return f"confsm: {e}"
     if isinstance(e, OSError) and e.errno in USER_ERRNOS:  # the disk, the folder: what a user can mend
         return f"confsm: {command}: {e.strerror}: {e.filename}" if e.filename else f"confsm: {command}: {e}"

@@ -272,7 +272,28 @@ def resolve_robot(exp: ExperimentConfig, exp_path: Path, robot_over: list[str], 
         robot = dataclasses.replace(robot, sim={**robot.sim, "sync": "lockstep"})
     check_tasks(exp, exp_path, robot)
     check_host(robot, listen=False)
+    if not embedded:
+        check_reachable_bus(robot)
     return robot
+
+
+IN_PROCESS_BUSES = ("local", "virtual")  # python-can interfaces whose frames never leave their process
+
+
+def check_reachable_bus(robot: RobotConfig) -> None:
+    """A learner daemon reaches the robot's cards from its own process: not over an in-process bus (the robot
+    side's `local` or `virtual` bus is its process's alone; the boards would never answer discovery)."""
+    bus = robot.can.bus
+    while isinstance(bus, dict) and bus.get("interface") == "faulty":
+        bus = bus.get("wrapped")
+    if isinstance(bus, dict) and bus.get("interface") in IN_PROCESS_BUSES:
+        raise ConfigError(
+            f"robot {robot.name}",
+            "can.bus.interface",
+            "a bus another process reaches for `confsm learn` (zenoh, socketcan, udp_multicast: "
+            f"--set robot.can.bus.interface=zenoh, as `confsm sim` is given); {bus['interface']} is for `confsm run`",
+            bus["interface"],
+        )
 
 
 def check_tasks(exp: ExperimentConfig, exp_path: Path, robot: RobotConfig) -> None:

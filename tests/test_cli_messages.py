@@ -210,3 +210,19 @@ def test_a_zenoh_port_already_taken_is_one_line_before_the_simulator_starts():
         endpoint = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
         last = one_line_exit_2(["sim", str(JAMES), "--set", f"zenoh.listen=[{endpoint}]"], "field 'zenoh.listen'")
     assert endpoint in last and "in use" in last
+
+
+def test_a_learner_daemon_on_an_in_process_bus_is_one_config_line_not_a_discovery_timeout(tmp_path):
+    """James' own config has the `local` bus of `confsm run`; a `confsm learn` on it would wait 60 s for boards
+    that no process can answer on it, then fail with a traceback. It is refused at start, naming the field."""
+    done = subprocess.run(
+        [sys.executable, "-m", "confsm.cli", "learn", str(JAMES_EXP), "--out", str(tmp_path / "run")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 2, done.stderr
+    last = done.stderr.strip().splitlines()[-1]
+    assert last.startswith("confsm: config error: robot james: field 'can.bus.interface'") and "zenoh" in last
+    assert "Traceback" not in done.stderr and not (tmp_path / "run" / "samples.sqlite").exists()
