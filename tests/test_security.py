@@ -361,6 +361,10 @@ def test_can_frames_cross_the_secure_zenoh_bus_between_the_two_configs(robot_sid
         cards.shutdown()
 
 
+def peers(bus) -> set[str]:
+    return {str(z) for z in bus._session.info.peers_zid()}
+
+
 def test_buses_of_one_host_meet_on_the_secure_rendezvous(site, robot_side):
     robot, _ = robot_side
     ch = free_zenoh_channel("rdv")
@@ -372,7 +376,12 @@ def test_buses_of_one_host_meet_on_the_secure_rendezvous(site, robot_side):
         try:
             assert a.channel_info.endswith(f"(loopback tls/127.0.0.1:{a._rendezvous})")
             # gossip links b and c directly (each presents the robot's certificate, trusted as this host's own)
-            assert wait_for(lambda: all(len(list(x._session.info.peers_zid())) == 2 for x in (a, b, c)))
+            zids = {x: str(x._session.info.zid()) for x in (a, b, c)}
+
+            def meshed() -> bool:  # each sees the other two (a process may hold other peers of its own)
+                return all({zids[y] for y in (a, b, c) if y is not x} <= peers(x) for x in (a, b, c))
+
+            assert wait_for(meshed), {zids[x]: sorted(peers(x)) for x in (a, b, c)}
             b.send(can.Message(arbitration_id=1, data=b"b"))
             assert a.recv(timeout=WAIT).arbitration_id == 1
             assert c.recv(timeout=WAIT).arbitration_id == 1
