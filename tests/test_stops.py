@@ -144,7 +144,8 @@ def test_a_run_stops_on_a_signal_in_one_line_naming_what_is_stored_and_resumes(
 def test_a_learner_waiting_for_its_robot_stops_on_sigint_in_a_background_job(tmp_path, start_job):
     """No robot up: the learner waits in the liveliness watch, where SIGINT (inherited ignored) stops it."""
     out = tmp_path / "run"
-    job = start_job(["learn", str(JAMES_EXP), "--out", str(out), *free_robot("stops", "robot.")], sigint_ignored=True)
+    robot = [*free_robot("stops", "robot."), "--set", "robot.can.bus.interface=zenoh"]  # one a daemon can reach
+    job = start_job(["learn", str(JAMES_EXP), "--out", str(out), *robot], sigint_ignored=True)
     _, waiting = job.wait_for("confsm: waiting for robot james:")
     assert waiting.endswith("; no robot is up there")
     assert job.stop(signal.SIGINT) == 130, job.seen
