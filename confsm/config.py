@@ -270,6 +270,10 @@ class EvaluationConfig:
     # workspace_targets.
     kind: str | list[str] | None = None
 
+    def reaches(self, epoch: int, last: int) -> bool:
+        """Whether the run's own evaluation at the task's epoch `epoch` (of `last`) runs the reaching trials."""
+        return epoch % self.every == 0 or epoch == last
+
     def kinds(self) -> list[str]:
         """The names of this task's evaluators, in the order their metrics are merged."""
         if self.kind is None:

@@ -21,6 +21,7 @@ the run waits for the last ones before it draws its figures.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import queue
 import subprocess
@@ -46,8 +47,7 @@ def due(cfg: ExperimentConfig, tasks: set[str], plan: EpochPlan) -> dict[str, in
     out = {}
     for name, own in plan.own.items():
         ev = cfg.tasks[name].evaluation
-        itself = own % ev.every == 0 or own == cfg.epochs  # `HeldOutEvaluator.reaches`
-        if name in tasks and ev.beside and own % ev.beside == 0 and not itself:
+        if name in tasks and ev.beside and own % ev.beside == 0 and not ev.reaches(own, cfg.epochs):
             out[name] = own
     return out
 
@@ -125,7 +125,8 @@ class BesideEvaluator:
         if proc is not None:
             proc.kill()
             proc.wait()
-            proc.stdin.close()  # type: ignore[union-attr]
+            with contextlib.suppress(OSError):  # a job line still buffered for a twin gone: nobody reads it
+                proc.stdin.close()  # type: ignore[union-attr]
 
     def _start(self) -> None:
         cmd = [sys.executable, "-m", "confsm.evaluation.twin", str(self.run_dir), str(self.experiment), *self.overrides]

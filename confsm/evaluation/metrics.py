@@ -279,7 +279,7 @@ class HeldOutEvaluator(Evaluator):
 
     def reaches(self, name: str, epoch: int) -> bool:
         """Whether the run's own evaluation of `name` at its epoch `epoch` runs the reaching trials (`every`)."""
-        return epoch % self.cfg.tasks[name].evaluation.every == 0 or epoch == self.cfg.epochs
+        return self.cfg.tasks[name].evaluation.reaches(epoch, self.cfg.epochs)
 
     def reaching(self, learner: TaskLearner, env: Environment, epoch: int) -> dict[str, Any]:
         """Only the reaching trials of `learner`'s task at its epoch `epoch` (`confsm.evaluation.beside`'s twin):
